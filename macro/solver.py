@@ -1,0 +1,364 @@
+"""Quasi-static Newton solver for one load step, and a load path with step bisection.
+
+Algorithm of one step (from the committed state ``u_n``, stress ``Sigma_n``, tangent ``C_n``):
+
+1. Predictor: with the committed tangent, solve ``K_ff du_f = -(R_f(u_n) + K_fd du_d)``
+   where ``du_d`` is the change of the prescribed displacements and
+   ``R = f_int - f_ext`` uses the step's external load. Set ``u = u_n + du``.
+2. Iterate: ``E_step = B (u - u_n)`` (the TOTAL increment of the step, never an
+   accumulation of trial increments); ``Sigma, C = material.trial(E_step)``;
+   ``R = f_int(Sigma) - f_ext``; solve ``K_ff(C) du_f = -R_f``.
+   Converged when ``|R_f| <= rtol * max(|f_ext + r|, atol)`` (``r`` the reactions) and
+   ``|du_f| <= max(utol * max(|u|, |u - u_n|), uatol)``; the correction is then not applied, so the
+   material's last trial is exactly the returned state. Otherwise ``u_f += du_f``.
+
+``iterations`` counts linear solves applied to ``u`` (the predictor is the first), so a
+linear material converges in 1. A :class:`~macro.material.MaterialFailure`, a singular
+tangent, a non-finite value or ``max_iter`` iterations end the step with
+``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable, Sequence, Union
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from macro.assembly import assemble_internal_force, assemble_stiffness
+from macro.bc import Loads, constrained_dofs, external_force
+from macro.elements import Quadrature, gauss_strain, quadrature
+from macro.material import MaterialFailure, MaterialPoint
+
+__all__ = ["State", "StepResult", "PathResult", "initial_state", "solve_step", "solve_path"]
+
+
+@dataclass(frozen=True, eq=False)
+class State:
+    """A mechanical state of the macro model (committed or trial).
+
+    Attributes
+    ----------
+    u : (n_dofs,) array
+        Nodal displacements, mm; dof ``2a + i``.
+    strain : (n_gp, 3) array
+        Total small strain ``B u``, Voigt, engineering shear.
+    stress : (n_gp, 3) array
+        Stress, MPa, tension-positive.
+    tangent : (n_gp, 3, 3) array
+        Material tangent at this state, MPa.
+    """
+
+    u: np.ndarray
+    strain: np.ndarray
+    stress: np.ndarray
+    tangent: np.ndarray
+
+    @property
+    def displacement(self) -> np.ndarray:
+        """Nodal displacements as (n_nodes, 2), mm."""
+        return self.u.reshape(-1, 2)
+
+
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """The outcome of :func:`solve_step`.
+
+    Attributes
+    ----------
+    converged : bool
+    state : State
+        The last trial state (the converged state if ``converged``).
+    reactions : (n_dofs,) array
+        Support forces on the body at the constrained dofs, N; zero on free dofs.
+    f_ext : (n_dofs,) array
+        External nodal forces of the step, N.
+    iterations : int
+        Linear solves applied to the displacement (predictor included).
+    residual_history : tuple of float
+        ``|R_f|`` in N after each material evaluation.
+    reference : float
+        ``max(|f_ext + r|, atol)`` at the last evaluation, N.
+    message : str
+        Why the step ended.
+    load_factor : float or None
+        Set by :func:`solve_path`.
+    """
+
+    converged: bool
+    state: State
+    reactions: np.ndarray
+    f_ext: np.ndarray
+    iterations: int
+    residual_history: tuple
+    reference: float
+    message: str
+    load_factor: float | None = None
+
+    @property
+    def u(self) -> np.ndarray:
+        """(n_dofs,) displacements, mm."""
+        return self.state.u
+
+    @property
+    def displacement(self) -> np.ndarray:
+        """(n_nodes, 2) displacements, mm."""
+        return self.state.displacement
+
+    @property
+    def stress(self) -> np.ndarray:
+        """(n_gp, 3) stress, MPa."""
+        return self.state.stress
+
+    @property
+    def strain(self) -> np.ndarray:
+        """(n_gp, 3) total strain."""
+        return self.state.strain
+
+    @property
+    def residual(self) -> float:
+        """Last free-dof residual norm, N (inf if none was computed)."""
+        return self.residual_history[-1] if self.residual_history else float("inf")
+
+
+@dataclass(frozen=True, eq=False)
+class PathResult:
+    """The outcome of :func:`solve_path`.
+
+    Attributes
+    ----------
+    results : tuple of StepResult
+        One per requested load factor, in order.
+    substeps : tuple of StepResult
+        Every converged (committed) sub-step, bisection steps included.
+    bisections : int
+        Number of step halvings.
+    state : State
+        The final committed state.
+    """
+
+    results: tuple
+    substeps: tuple
+    bisections: int
+    state: State
+
+
+def initial_state(mesh, material: MaterialPoint, quad: Quadrature | None = None) -> State:
+    """The undeformed committed state: ``u = 0``, the material's committed stress and tangent.
+
+    Calls ``material.trial(0)`` and then ``material.revert()``.
+    """
+    quad = quadrature(mesh) if quad is None else quad
+    zero = np.zeros((quad.n_gp, 3))
+    stress, tangent = material.trial(zero)
+    material.revert()
+    return State(np.zeros(mesh.n_dofs), zero, np.asarray(stress), np.asarray(tangent))
+
+
+def _solve(K, free, rhs):
+    """Solve ``K_ff x = rhs``; None if singular or non-finite."""
+    try:
+        with np.errstate(all="ignore"):
+            x = spla.splu(K[free][:, free].tocsc()).solve(rhs)
+    except RuntimeError:  # "Factor is exactly singular"
+        return None
+    return x if np.all(np.isfinite(x)) else None
+
+
+def solve_step(
+    mesh,
+    material: MaterialPoint,
+    state: State,
+    loads: Loads,
+    *,
+    quad: Quadrature | None = None,
+    thickness: float = 1.0,
+    rtol: float = 1e-8,
+    utol: float = 1e-8,
+    atol: float = 1e-12,
+    uatol: float | None = None,
+    max_iter: int = 25,
+) -> StepResult:
+    """Newton iterations for one quasi-static load step (see the module docstring).
+
+    Parameters
+    ----------
+    mesh : Mesh
+    material : MaterialPoint
+        Batch of ``mesh.n_gp`` points; its committed state must correspond to ``state``.
+    state : State
+        Last committed state (:func:`initial_state` for the first step).
+    loads : Loads
+        Total prescribed displacements (mm) and loads of the end of this step.
+    quad : Quadrature, optional
+        Precomputed :func:`macro.elements.quadrature` of ``mesh``.
+    thickness : float
+        mm.
+    rtol, atol : float
+        Relative and absolute (N) residual tolerance.
+    utol : float
+        Relative displacement-correction tolerance.
+    uatol : float, optional
+        Absolute displacement-correction tolerance, mm (default 1e-12 x the mesh's
+        bounding-box size), so that a step that stays at u = 0 can converge.
+    max_iter : int
+        Maximum number of linear solves.
+
+    Returns
+    -------
+    StepResult
+        Never raises on non-convergence: check ``converged``. The material is left with
+        its last trial state; commit or revert it.
+    """
+    quad = quadrature(mesh) if quad is None else quad
+    fixed, values = constrained_dofs(mesh, loads.dirichlet)
+    free = np.setdiff1d(np.arange(mesh.n_dofs), fixed)
+    f_ext = external_force(mesh, quad, loads, thickness)
+    history: list[float] = []
+    if uatol is None:
+        uatol = 1e-12 * float(np.ptp(mesh.nodes, axis=0).max())  # mm
+
+    def result(ok, st, r, ref, msg, its):
+        return StepResult(ok, st, r, f_ext, its, tuple(history), ref, msg)
+
+    # predictor with the committed tangent
+    R = assemble_internal_force(quad, state.stress, thickness) - f_ext
+    K = assemble_stiffness(quad, state.tangent, thickness)
+    du_d = values - state.u[fixed]
+    du_f = _solve(K, free, -(R[free] + K[free][:, fixed] @ du_d))
+    u = state.u.copy()
+    u[fixed] = values
+    ref = atol
+    if du_f is None:
+        return result(False, state, np.zeros_like(f_ext), ref, "singular committed tangent", 0)
+    u[free] += du_f
+    iterations = 1
+    while True:
+        E_step = gauss_strain(quad, u - state.u)
+        trial = state
+        try:
+            stress, tangent = material.trial(E_step)
+        except MaterialFailure as err:
+            return result(False, trial, np.zeros_like(f_ext), ref,
+                          f"material failure: {err}", iterations)
+        trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
+        f_int = assemble_internal_force(quad, trial.stress, thickness)
+        R = f_int - f_ext
+        reactions = np.zeros_like(f_ext)
+        reactions[fixed] = R[fixed]
+        ref = max(float(np.linalg.norm(f_ext + reactions)), atol)
+        res = float(np.linalg.norm(R[free]))
+        history.append(res)
+        if not (np.isfinite(res) and np.all(np.isfinite(trial.tangent))):
+            return result(False, trial, reactions, ref, "non-finite stress or tangent", iterations)
+        K = assemble_stiffness(quad, trial.tangent, thickness)
+        du_f = _solve(K, free, -R[free])
+        if du_f is None:
+            return result(False, trial, reactions, ref, "singular tangent", iterations)
+        scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
+        if res <= rtol * ref and np.linalg.norm(du_f) <= max(utol * scale, uatol):
+            msg = f"converged in {iterations} iterations"
+            return result(True, trial, reactions, ref, msg, iterations)
+        if iterations >= max_iter:
+            msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
+            return result(False, trial, reactions, ref, msg, iterations)
+        u[free] += du_f
+        iterations += 1
+
+
+def solve_path(
+    mesh,
+    material: MaterialPoint,
+    loading: Union[Loads, Callable[[float], Loads]],
+    factors: Sequence[float],
+    *,
+    state: State | None = None,
+    start: float = 0.0,
+    min_step: float | None = None,
+    grow: float = 2.0,
+    callback: Callable[[float, StepResult], None] | None = None,
+    quad: Quadrature | None = None,
+    **newton,
+) -> PathResult:
+    """Run a sequence of load factors with automatic step bisection.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    material : MaterialPoint
+    loading : Loads or callable
+        ``loading(factor) -> Loads`` with totals at that load factor; a :class:`Loads` means
+        proportional loading ``loads.scaled(factor)``.
+    factors : sequence of float
+        Target load factors, visited in order.
+    state : State, optional
+        Committed state at ``start`` (default :func:`initial_state`).
+    start : float
+        Load factor of ``state``.
+    min_step : float, optional
+        Floor on the sub-step size (in load factor); default ``|target - previous| / 1024``.
+    grow : float
+        After a converged sub-step the next one is ``grow`` times longer (capped by the
+        distance to the target).
+    callback : callable, optional
+        ``callback(factor, result)`` after every committed sub-step (e.g. to write output).
+    quad : Quadrature, optional
+    **newton
+        Passed to :func:`solve_step` (``thickness``, ``rtol``, ``atol``, ``utol``, ``uatol``,
+        ``max_iter``).
+
+    Returns
+    -------
+    PathResult
+
+    Raises
+    ------
+    RuntimeError
+        One line naming the load step, the load factor reached and the last residual, when
+        a sub-step would have to drop below ``min_step``.
+
+    Notes
+    -----
+    ``material.commit()`` is called only after a converged sub-step, ``material.revert()``
+    after every failed one.
+    """
+    quad = quadrature(mesh) if quad is None else quad
+    load_at = loading.scaled if isinstance(loading, Loads) else loading
+    state = initial_state(mesh, material, quad) if state is None else state
+    lam, results, substeps, bisections = float(start), [], [], 0
+    for i, target in enumerate(map(float, factors)):
+        span = target - lam
+        floor = abs(span) / 1024 if min_step is None else float(min_step)
+        dlam = span
+        while True:
+            remaining = target - lam
+            last = abs(dlam) >= abs(remaining)
+            dlam = remaining if last else dlam
+            res = solve_step(mesh, material, state, load_at(lam + dlam), quad=quad, **newton)
+            if res.converged:
+                material.commit()
+                lam = target if last else lam + dlam
+                res = replace(res, load_factor=lam)
+                state = res.state
+                substeps.append(res)
+                if callback is not None:
+                    callback(lam, res)
+                if last:
+                    results.append(res)
+                    break
+                dlam *= grow
+                continue
+            material.revert()
+            bisections += 1
+            if abs(dlam) / 2 < floor or span == 0:
+                last_r = (f"{res.residual:.3e} N (reference {res.reference:.3e} N)"
+                          if res.residual_history else "none computed")
+                raise RuntimeError(
+                    f"solve_path: load step {i + 1} ({start if i == 0 else factors[i - 1]:.6g}"
+                    f" -> {target:.6g}) failed at load factor {lam:.6g} + {dlam:.3g}; step "
+                    f"{dlam / 2:.3g} is below the floor {floor:.3g}; last residual {last_r}: "
+                    f"{res.message}"
+                )
+            dlam /= 2
+    return PathResult(tuple(results), tuple(substeps), bisections, state)

@@ -1,0 +1,96 @@
+"""Explicit, idempotent Taichi initialisation (the backend is chosen at the edge).
+
+``init(arch, precision)`` is the only place that calls ``ti.init``. It may be called
+again with the same arguments (a no-op); a different arch or precision after kernels
+ran is refused, since Taichi cannot switch backends under live data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ARCHS = ("cpu", "cuda", "vulkan", "metal", "gpu")
+PRECISIONS = ("float64", "float32")
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """What actually runs: the requested and resolved arch, and the float precision."""
+
+    arch: str
+    precision: str
+    resolved_arch: str
+
+    @property
+    def np_float(self):
+        import numpy as np
+
+        return np.float64 if self.precision == "float64" else np.float32
+
+
+_runtime: Runtime | None = None
+
+
+def init(arch: str = "cpu", precision: str = "float64", *, quiet: bool = True) -> Runtime:
+    """Initialise Taichi once for this process.
+
+    Parameters
+    ----------
+    arch : {"cpu", "cuda", "vulkan", "metal", "gpu"}
+        Backend. ``gpu`` lets Taichi pick an available GPU backend.
+    precision : {"float64", "float32"}
+        Default float type of every cell kernel. float64 is the default; float32 is an
+        option whose error is measured in ``benchmarks/``.
+    quiet : bool
+        Silence Taichi's banner.
+
+    Returns
+    -------
+    Runtime
+        The arch and precision in force (also available as :func:`runtime_info`).
+    """
+    global _runtime
+    if arch not in ARCHS:
+        raise ValueError(f"unknown arch {arch!r}: choose one of {', '.join(ARCHS)}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}: choose float64 or float32")
+    if _runtime is not None:
+        if (_runtime.arch, _runtime.precision) == (arch, precision):
+            return _runtime
+        raise RuntimeError(
+            f"taichi_gem already initialised with arch={_runtime.arch}, "
+            f"precision={_runtime.precision}; cannot switch to {arch}/{precision}"
+        )
+    import taichi as ti
+
+    ti_arch = {
+        "cpu": ti.cpu,
+        "cuda": ti.cuda,
+        "vulkan": ti.vulkan,
+        "metal": ti.metal,
+        "gpu": ti.gpu,
+    }[arch]
+    fp = ti.f64 if precision == "float64" else ti.f32
+    ti.init(
+        arch=ti_arch,
+        default_fp=fp,
+        default_ip=ti.i32,
+        random_seed=0,
+        offline_cache=True,
+        log_level=ti.WARN if quiet else ti.INFO,
+    )
+    resolved = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+    if arch == "cpu" and resolved not in ("x64", "arm64"):
+        resolved = resolved
+    if precision == "float64" and resolved in ("metal", "vulkan"):
+        # These backends lack f64; fail loudly instead of silently computing in f32.
+        raise RuntimeError(f"precision float64 is not supported on {resolved}; use --precision float32")
+    _runtime = Runtime(arch=arch, precision=precision, resolved_arch=resolved)
+    return _runtime
+
+
+def runtime_info() -> Runtime:
+    """The runtime in force; raises if :func:`init` was not called."""
+    if _runtime is None:
+        raise RuntimeError("taichi_gem.init(arch=..., precision=...) has not been called")
+    return _runtime

@@ -1,0 +1,412 @@
+"""The batch: every disk and contact of every cell in one set of flat Taichi ndarrays.
+
+Layout (n = disks of all cells, C = cells, M = neighbour slots per disk, E = n M):
+
+=================  ==========  =====================================================
+array              shape       meaning (units)
+=================  ==========  =====================================================
+d_cell             (n,) i32    cell of each disk
+r                  (n,) f      radius, mm
+s                  (n,) vec2   committed fractional centre, x = H0 s (mm)
+theta              (n,) f      committed rotation, rad (counter-clockwise)
+du                 (n,) vec3   trial fluctuation increment (u1, u2, r*dtheta), mm
+d0, nd             (C,) i32    first disk and disk count of each cell
+H0                 (C,) mat2   committed cell matrix, columns = cell vectors, mm
+dE                 (C,) mat2   trial step strain (symmetric), from the committed state
+kn, kt, mu         (C,) f      contact stiffness N/mm, friction coefficient tan(phi)
+e_cnt              (n,) i32    neighbour entries of each disk
+e_j, e_k           (E,)        partner disk, integer image shift (vec2 i32)
+e_own, e_mate      (E,) i32    1 if the entry's disk owns the contact; mate entry
+T0, bond0          (E,)        committed tangential force (N) and bond state
+cnf, ctf, dref     (E,) f      bond strengths (N) and the bond's zero overlap (mm)
+N, T, status,bond  (E,)        trial normal/tangential force (N), status, bond state
+=================  ==========  =====================================================
+
+Bond state: 0 none, 1 holds, 2 broken in tension, 3 broken in shear (permanent).
+The committed state is (H0, s, theta, T0, bond0); the trial state is (dE, du) and the
+contact forces derived from it. ``commit`` folds the trial into the committed arrays;
+``revert`` zeroes the trial. Neighbour lists are an index shared by both states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import taichi as ti
+
+from taichi_gem.backend import runtime_info
+from taichi_gem.packing import Packing
+from taichi_gem.params import ContactParams, SolverSettings
+
+
+@dataclass(frozen=True)
+class Features:
+    """Compile-time feature set of a batch (STYLE rule 3): bond logic only when needed."""
+
+    bonds: bool = False
+
+
+def _vec(n, dim, dtype):
+    return ti.Vector.ndarray(dim, dtype, shape=max(n, 1))
+
+
+def _mat(n, a, b, dtype):
+    return ti.Matrix.ndarray(a, b, dtype, shape=max(n, 1))
+
+
+def _sca(n, dtype):
+    return ti.ndarray(dtype, shape=max(n, 1))
+
+
+class CellBatch:
+    """All cells of a batch (see the module docstring for the layout).
+
+    Parameters
+    ----------
+    packings : sequence of Packing
+        One packing per cell (ragged sizes allowed).
+    params : ContactParams or sequence of ContactParams
+        Contact law per cell (or one for all).
+    settings : SolverSettings
+        Tolerances of the equilibrium solve.
+    max_neighbours : int
+        Initial neighbour slots per disk M; grown automatically on overflow.
+    bonds : bool or None
+        Compile the bond logic in; default: when any cell's params are cohesive.
+    """
+
+    def __init__(
+        self,
+        packings: Sequence[Packing],
+        params: ContactParams | Sequence[ContactParams] = ContactParams(),
+        settings: SolverSettings = SolverSettings(),
+        max_neighbours: int = 12,
+        bonds: bool | None = None,
+    ):
+        rt = runtime_info()
+        self.runtime = rt
+        self.f = ti.f64 if rt.precision == "float64" else ti.f32
+        self.npf = rt.np_float
+        packings = list(packings)
+        if not packings:
+            raise ValueError("a batch needs at least one cell")
+        if isinstance(params, ContactParams):
+            params = [params] * len(packings)
+        params = list(params)
+        if len(params) != len(packings):
+            raise ValueError(f"{len(packings)} packings but {len(params)} parameter sets")
+        self.packings = packings
+        self.params = params
+        self.settings = settings
+        if bonds is None:
+            bonds = any(p.cohesive for p in params)
+        self.features = Features(bonds=bool(bonds))
+
+        self.C = len(packings)
+        sizes = np.array([p.n for p in packings], dtype=np.int32)
+        self.nd_np = sizes
+        self.d0_np = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
+        self.n = int(sizes.sum())
+        self.M = int(max_neighbours)
+        self.r_np = np.concatenate([p.r for p in packings]).astype(np.float64)
+        self.rmax_np = np.array([p.r.max() for p in packings])
+        self.rmean_np = np.array([p.r.mean() for p in packings])
+        self.bin_capacity = 0
+        self._alloc_disks_cells()
+        self._alloc_entries(self.M)
+        self._load(packings, params)
+        self.H0_np = np.stack([p.H for p in packings]).astype(np.float64)
+        self.dE_np = np.zeros((self.C, 2, 2))
+        self.H_build_np = self.H0_np.copy()
+        self.err_np = np.zeros(self.C, dtype=np.int64)
+        self.rebuilds = 0
+        self.step_index = 0
+        self.cracks: list[np.ndarray] = []
+        self._old = None
+        from taichi_gem import solver
+
+        all_cells = np.ones(self.C, dtype=bool)
+        solver.rebuild_neighbours(self, all_cells)
+        solver.update_contacts(self, all_cells)
+        solver.compute_stress(self, all_cells)
+        self._check_overlaps()
+
+    # ------------------------------------------------------------------ allocation
+    def _alloc_disks_cells(self):
+        n, C, f = self.n, self.C, self.f
+        self.d_cell = _sca(n, ti.i32)
+        self.r = _sca(n, f)
+        self.s = _vec(n, 2, f)
+        self.theta = _sca(n, f)
+        self.du = _vec(n, 3, f)
+        self.res = _vec(n, 3, f)
+        self.Minv = _mat(n, 3, 3, f)
+        self.s_eff = _vec(n, 2, f)
+        self.s_build = _vec(n, 2, f)
+        self.bin_of = _sca(n, ti.i32)
+        self.items = _sca(n, ti.i32)
+        # Krylov work vectors
+        self.work = {k: _vec(n, 3, f) for k in ("x", "r", "z", "p", "q", "rhat", "v", "s", "t")}
+        self.d0 = _sca(C, ti.i32)
+        self.nd = _sca(C, ti.i32)
+        self.H0 = _mat(C, 2, 2, f)
+        self.dE = _mat(C, 2, 2, f)
+        self.dEdir = _mat(C, 2, 2, f)
+        self.kn = _sca(C, f)
+        self.kt = _sca(C, f)
+        self.mu = _sca(C, f)
+        self.skin = _sca(C, f)
+        self.nbx = _sca(C, ti.i32)
+        self.nby = _sca(C, ti.i32)
+        self.b0 = _sca(C, ti.i32)
+        self.err = _sca(C, ti.i32)
+        self.active = _sca(C, ti.i32)
+        self.rmax = _sca(C, f)
+        self.fscale = _sca(C, f)
+        self.nonfinite = _sca(C, ti.i32)
+        self.drift = _sca(C, f)
+        self.sigma = _mat(C, 2, 2, f)
+        self.dsigma = _mat(C, 2, 2, f)
+        self.fabric = _mat(C, 2, 2, f)
+        self.counts = ti.Vector.ndarray(3, ti.i32, shape=C)
+        self.cell_scal = {k: _sca(C, f) for k in ("a", "b", "c", "d")}
+
+    def _alloc_entries(self, M):
+        n, f = self.n, self.f
+        E = n * M
+        self.M = M
+        self.e_cnt = _sca(n, ti.i32)
+        self.e_j = _sca(E, ti.i32)
+        self.e_k = ti.Vector.ndarray(2, ti.i32, shape=E)
+        self.e_own = _sca(E, ti.i32)
+        self.e_mate = _sca(E, ti.i32)
+        self.T0 = _sca(E, f)
+        self.bond0 = _sca(E, ti.i32)
+        self.cnf = _sca(E, f)
+        self.ctf = _sca(E, f)
+        self.dref = _sca(E, f)
+        self.N = _sca(E, f)
+        self.T = _sca(E, f)
+        self.status = _sca(E, ti.i32)
+        self.bond = _sca(E, ti.i32)
+        self.nvec = _vec(E, 2, f)
+        self.dist = _sca(E, f)
+        self.lvec = _vec(E, 2, f)
+        self.l0vec = _vec(E, 2, f)
+        self.qc = _vec(E, 3, f)
+
+    def _load(self, packings, params):
+        npf = self.npf
+        self.d_cell.from_numpy(np.repeat(np.arange(self.C, dtype=np.int32), self.nd_np))
+        self.r.from_numpy(self.r_np.astype(npf))
+        s = np.concatenate([p.x / p.cell for p in packings]).astype(npf)
+        self.s.from_numpy(s)
+        self.theta.fill(0)
+        self.du.fill(0)
+        self.d0.from_numpy(self.d0_np)
+        self.nd.from_numpy(self.nd_np)
+        self.H0.from_numpy(np.stack([p.H for p in packings]).astype(npf))
+        self.dE.fill(0)
+        self.kn.from_numpy(np.array([p.kn for p in params], dtype=npf))
+        self.kt.from_numpy(np.array([p.kt for p in params], dtype=npf))
+        self.mu.from_numpy(np.array([p.mu for p in params], dtype=npf))
+        self.skin.from_numpy((self.settings.skin * self.rmean_np).astype(npf))
+        self.err.fill(0)
+        self.e_cnt.fill(0)
+        self.T0.fill(0)
+        self.bond0.fill(0)
+        self.cnf.fill(0)
+        self.ctf.fill(0)
+        self.dref.fill(0)
+
+    def _check_overlaps(self, limit: float = 0.1):
+        """Refuse packings whose overlaps exceed ``limit`` times the smaller radius."""
+        M = self.M
+        dist = self.dist.to_numpy().reshape(self.n, M)
+        cnt = self.e_cnt.to_numpy()
+        own = self.e_own.to_numpy().reshape(self.n, M)
+        j = self.e_j.to_numpy().reshape(self.n, M)
+        valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
+        ri = np.broadcast_to(self.r_np[:, None], (self.n, M))
+        rj = self.r_np[np.where(valid, j, 0)]
+        rel = np.where(valid, (ri + rj - dist) / np.minimum(ri, rj), -np.inf)
+        if rel.size and rel.max() > limit:
+            i, q = np.unravel_index(np.argmax(rel), rel.shape)
+            c = int(np.searchsorted(self.d0_np, i, side="right") - 1)
+            raise ValueError(
+                f"cell {c}: disks {i - self.d0_np[c]} and {j[i, q] - self.d0_np[c]} overlap by "
+                f"{rel[i, q]:.3g} of the smaller radius (more than {limit:g}): not a packing"
+            )
+
+    # ------------------------------------------------------------------ state
+    def bond_initial_contacts(self, cn=None, ct=None, factors=None, gap_tol=1e-6,
+                              zero_at_bonding=False, cells=None):
+        """Bond every touching pair of the (masked) cells with strengths cn, ct (MPa).
+
+        ``cn``, ``ct`` default to each cell's ContactParams; ``factors`` is an optional
+        (n*M,) multiplier per entry (random strengths). Requires ``features.bonds``.
+        """
+        from taichi_gem import kernels_state as kst
+        from taichi_gem import solver
+
+        if not self.features.bonds:
+            raise ValueError("this batch was built without bonds (features.bonds is False)")
+        mask = self.mask(cells)
+        cn = np.array([p.cn for p in self.params]) if cn is None else np.broadcast_to(cn, self.C)
+        ct = np.array([p.ct for p in self.params]) if ct is None else np.broadcast_to(ct, self.C)
+        cn_a = ti.ndarray(self.f, shape=self.C)
+        ct_a = ti.ndarray(self.f, shape=self.C)
+        cn_a.from_numpy(np.asarray(cn, dtype=self.npf))
+        ct_a.from_numpy(np.asarray(ct, dtype=self.npf))
+        fac = ti.ndarray(self.f, shape=self.n * self.M)
+        if factors is None:
+            fac.fill(1.0)
+        else:
+            fac.from_numpy(np.asarray(factors, dtype=self.npf))
+        self.set_active(mask)
+        kst.bond_contacts(self.M, self.d_cell, self.active, self.r, self.e_cnt, self.e_j,
+                          self.e_own, self.dist, cn_a, ct_a, fac, float(gap_tol),
+                          int(bool(zero_at_bonding)), self.bond0, self.cnf, self.ctf, self.dref)
+        solver.update_contacts(self, mask.astype(bool))
+        solver.compute_stress(self, mask.astype(bool))
+
+    def solve(self, dE, cells=None):
+        """Trial step: equilibrium under step strain dE (tensor (2,2) or (C,2,2))."""
+        from taichi_gem import solver
+
+        return solver.solve_step(self, dE, cells)
+
+    def tangent(self, cells=None) -> np.ndarray:
+        """Consistent tangent (C, 3, 3) of the current (converged) trial state."""
+        from taichi_gem import solver
+
+        return solver.tangent(self, cells)
+
+    def commit(self, cells=None) -> None:
+        """Accept the trial state of the (masked) cells; record broken bonds."""
+        from taichi_gem import kernels_state as kst
+
+        mask = self.mask(cells).astype(bool)
+        if self.features.bonds:
+            self._record_cracks(mask)
+        self.set_active(mask)
+        kst.commit_disks(self.M, self.d_cell, self.active, self.r, self.H0, self.dE, self.s,
+                         self.theta, self.du, self.e_cnt, self.e_own, self.T, self.bond,
+                         self.T0, self.bond0, self.features.bonds)
+        Hp = np.einsum("cab,cbd->cad", np.eye(2) + self.dE_np, self.H0_np)
+        self.H0_np[mask] = Hp[mask]
+        self.dE_np[mask] = 0.0
+        self.H0.from_numpy(self.H0_np.astype(self.npf))
+        self.dE.from_numpy(self.dE_np.astype(self.npf))
+        self.step_index += 1
+
+    def revert(self, cells=None) -> None:
+        """Discard the trial state of the (masked) cells (back to the last commit)."""
+        from taichi_gem import kernels_state as kst
+        from taichi_gem import solver
+
+        mask = self.mask(cells).astype(bool)
+        self.set_active(mask)
+        kst.zero_trial(self.d_cell, self.active, self.du)
+        self.dE_np[mask] = 0.0
+        self.dE.from_numpy(self.dE_np.astype(self.npf))
+        self.err_np[mask] = 0
+        solver.update_contacts(self, mask)
+        solver.compute_stress(self, mask)
+
+    def _record_cracks(self, mask):
+        """Append (step, cell, i, j, mode, x, y) rows for bonds broken in this trial."""
+        M = self.M
+        b0 = self.bond0.to_numpy().reshape(self.n, M)
+        b1 = self.bond.to_numpy().reshape(self.n, M)
+        cnt = self.e_cnt.to_numpy()
+        own = self.e_own.to_numpy().reshape(self.n, M)
+        valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
+        valid &= np.repeat(mask, self.nd_np)[:, None]
+        new = valid & (b0 == 1) & (b1 >= 2)
+        if not new.any():
+            return
+        i, q = np.nonzero(new)
+        j = self.e_j.to_numpy().reshape(self.n, M)[i, q]
+        cell = np.searchsorted(self.d0_np, i, side="right") - 1
+        x = self.positions()
+        l = self.lvec.to_numpy().reshape(self.n, M, 2)[i, q]
+        r = self.r_np
+        pt = x[i] + l * (r[i] / (r[i] + r[j]))[:, None]
+        rows = np.column_stack([np.full(len(i), self.step_index + 1), cell, i - self.d0_np[cell],
+                                j - self.d0_np[cell], b1[i, q] - 1, pt])
+        self.cracks.append(rows)
+
+    # ------------------------------------------------------------------ results
+    def stress(self) -> np.ndarray:
+        """(C, 2, 2) homogenized stress (34) of the trial state, MPa, tension-positive."""
+        return self.sigma.to_numpy().astype(np.float64)
+
+    def stress_voigt(self) -> np.ndarray:
+        """(C, 3) Voigt stress [S11, S22, S12] (symmetric part), MPa."""
+        from taichi_gem.solver import tensor_to_voigt_stress
+
+        return tensor_to_voigt_stress(self.stress())
+
+    def fabric_tensor(self) -> np.ndarray:
+        """(C, 2, 2) fabric tensor P (42) of the trial contacts."""
+        return self.fabric.to_numpy().astype(np.float64)
+
+    def contact_counts(self) -> np.ndarray:
+        """(C, 3) int: active contacts, sliding contacts, broken bonds."""
+        return self.counts.to_numpy()
+
+    def positions(self) -> np.ndarray:
+        """(n, 2) trial disk centres x = H' s + du (mm), all cells."""
+        Hp = np.einsum("cab,cbd->cad", np.eye(2) + self.dE_np, self.H0_np)
+        cell = np.repeat(np.arange(self.C), self.nd_np)
+        s = self.s.to_numpy().astype(np.float64)
+        du = self.du.to_numpy().astype(np.float64)
+        return np.einsum("nab,nb->na", Hp[cell], s) + du[:, :2]
+
+    def contacts(self, c: int) -> dict:
+        """Active contacts of cell c as numpy arrays (local disk indices i, j, N, T, n, l,
+        status, bond state); for tests, plots and output."""
+        M = self.M
+        sl = self.cell_slice(c)
+        cnt = self.e_cnt.to_numpy()[sl]
+        E = slice(sl.start * M, sl.stop * M)
+        own = self.e_own.to_numpy()[E].reshape(-1, M)
+        status = self.status.to_numpy()[E].reshape(-1, M)
+        valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
+        act = valid & (status != 0)
+        ii, qq = np.nonzero(act)
+        flat = ii * M + qq
+        get = lambda a: a.to_numpy()[E].reshape((-1,) + a.to_numpy().shape[1:])[flat]
+        return {
+            "i": ii, "j": get(self.e_j) - sl.start, "k": get(self.e_k),
+            "N": get(self.N).astype(np.float64), "T": get(self.T).astype(np.float64),
+            "n": get(self.nvec).astype(np.float64), "l": get(self.lvec).astype(np.float64),
+            "status": get(self.status), "bond": get(self.bond),
+        }
+
+    # ------------------------------------------------------------------ helpers
+    def mask(self, cells=None) -> np.ndarray:
+        """(C,) int32 mask from None (all), a boolean array or a list of cell indices."""
+        if cells is None:
+            return np.ones(self.C, dtype=np.int32)
+        cells = np.asarray(cells)
+        if cells.dtype == bool:
+            if cells.shape != (self.C,):
+                raise ValueError(f"cell mask must have shape ({self.C},), got {cells.shape}")
+            return cells.astype(np.int32)
+        m = np.zeros(self.C, dtype=np.int32)
+        m[cells] = 1
+        return m
+
+    def set_active(self, mask):
+        self.active.from_numpy(np.asarray(mask, dtype=np.int32))
+
+    def cell_slice(self, c) -> slice:
+        """Disk index range of cell c."""
+        return slice(int(self.d0_np[c]), int(self.d0_np[c] + self.nd_np[c]))
+
+    def kernel_args_entries(self):
+        return (self.e_cnt, self.e_j, self.e_k, self.e_own)

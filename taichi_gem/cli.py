@@ -1,0 +1,64 @@
+"""The ``taichi-gem`` command: subcommands, each in its own ``cmd_*`` module.
+
+Every subcommand takes ``--arch``; user errors print one line ``taichi-gem: error: ...``
+to stderr and exit with status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> module; each module defines add_arguments(parser) and run(args) -> int
+COMMANDS = {
+    "rve": "taichi_gem.cmd_rve",
+    "pack": "taichi_gem.cmd_pack",
+}
+
+
+class UserError(Exception):
+    """An error in the user's input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's own contract)
+        self.exit(2, f"taichi-gem {self.prog.split()[-1]}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="taichi-gem", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, modname in COMMANDS.items():
+        mod = importlib.import_module(modname)
+        p = sub.add_parser(name, help=(mod.__doc__ or "").strip().splitlines()[0])
+        p.add_argument(
+            "--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "gpu"],
+            help="Taichi backend (default cpu)",
+        )
+        p.add_argument(
+            "--precision", default="float64", choices=["float64", "float32"],
+            help="float precision of the cell kernels (default float64)",
+        )
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``taichi-gem`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("taichi-gem: interrupted", file=sys.stderr)
+        return 130
+    except (UserError, ValueError, OSError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"taichi-gem {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""Kernels that move state: commit a trial, make bonds (per-cell masked)."""
+
+
+import taichi as ti
+
+from taichi_gem.contact_law import OPEN
+
+
+@ti.kernel
+def commit_disks(
+    M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(), r: ti.types.ndarray(),
+    H0: ti.types.ndarray(), dE: ti.types.ndarray(), s: ti.types.ndarray(),
+    theta: ti.types.ndarray(), du: ti.types.ndarray(),
+    e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), T: ti.types.ndarray(),
+    bond: ti.types.ndarray(), T0: ti.types.ndarray(), bond0: ti.types.ndarray(),
+    bonds: ti.template(),
+):
+    """Fold the trial into the committed state: s += H'^-1 du, theta += du[2]/r,
+    T0 = T, bond0 = bond; du = 0. (H0 and dE are per-cell and updated on the host.)"""
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            Hp = (ti.Matrix.identity(float, 2) + dE[c]) @ H0[c]
+            s[i] += Hp.inverse() @ ti.Vector([du[i][0], du[i][1]])
+            theta[i] += du[i][2] / r[i]
+            du[i] = ti.Vector([0.0, 0.0, 0.0])
+            for q in range(e_cnt[i]):
+                e = i * M + q
+                if e_own[e] != 0:
+                    T0[e] = T[e]
+                    if ti.static(bonds):
+                        bond0[e] = bond[e]
+
+
+@ti.kernel
+def zero_trial(d_cell: ti.types.ndarray(), active: ti.types.ndarray(), du: ti.types.ndarray()):
+    """Discard the trial fluctuations of the masked cells."""
+    for i in range(d_cell.shape[0]):
+        if active[d_cell[i]] != 0:
+            du[i] = ti.Vector([0.0, 0.0, 0.0])
+
+
+@ti.kernel
+def bond_contacts(
+    M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(), r: ti.types.ndarray(),
+    e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_own: ti.types.ndarray(),
+    dist: ti.types.ndarray(), cn: ti.types.ndarray(), ct: ti.types.ndarray(),
+    factor: ti.types.ndarray(), gap_tol: float, zero_at_bonding: ti.i32,
+    bond0: ti.types.ndarray(), cnf: ti.types.ndarray(), ctf: ti.types.ndarray(),
+    dref: ti.types.ndarray(),
+):
+    """Bond every touching pair (overlap >= -gap_tol (r_i + r_j)) of the masked cells.
+
+    Strength in force: cn[c] * factor[e] * 2 min(r_i, r_j) * 1 mm (N), likewise ct.
+    With zero_at_bonding the bond's zero overlap is the current overlap (stress-free).
+    """
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            for q in range(e_cnt[i]):
+                e = i * M + q
+                if e_own[e] != 0:
+                    j = e_j[e]
+                    delta = r[i] + r[j] - dist[e]
+                    if delta >= -gap_tol * (r[i] + r[j]):
+                        w = 2.0 * ti.min(r[i], r[j])
+                        bond0[e] = 1
+                        cnf[e] = cn[c] * factor[e] * w
+                        ctf[e] = ct[c] * factor[e] * w
+                        dref[e] = delta if zero_at_bonding != 0 else 0.0

@@ -1,0 +1,185 @@
+"""Batched, matrix-free Krylov solvers with per-cell convergence masks.
+
+Each cell of the batch is an independent linear system; scalars (alpha, beta, ...) are
+per cell, and a cell leaves the active set as soon as its own relative residual
+|r| <= rtol |b| holds, after which it costs nothing. ``pcg`` needs a symmetric positive
+(semi-)definite operator; ``bicgstab`` (right-preconditioned) takes the non-symmetric
+exact Jacobian. Both use the per-disk 3x3 block-Jacobi preconditioner ``batch.Minv``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from taichi_gem import kernels_krylov as kk
+from taichi_gem import kernels_stiffness as ks
+
+
+@dataclass
+class KrylovResult:
+    """Per-cell outcome: iterations, final relative residual, converged flag."""
+
+    iterations: np.ndarray
+    relres: np.ndarray
+    converged: np.ndarray
+
+
+class StiffnessOperator:
+    """y = K v for the batch's current trial contacts.
+
+    kind 'KS': symmetric iteration matrix; kind 'KT': exact Jacobian of the step map.
+    ``reg`` adds reg * kn * v (rattlers, free rotations).
+    """
+
+    def __init__(self, batch, kind: str, reg: float):
+        if kind not in ("KS", "KT"):
+            raise ValueError(f"unknown operator kind {kind!r}")
+        self.b = batch
+        self.kind = kind
+        self.reg = float(reg)
+
+    def apply(self, v, y):
+        b = self.b
+        if self.kind == "KS":
+            ks.ks_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.e_cnt, b.e_j, b.e_own,
+                                b.status, b.N, b.nvec, b.dist, v, b.qc)
+        else:
+            ks.exact_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, b.dEdir, 0,
+                                   b.e_cnt, b.e_j, b.e_own, b.status, b.N, b.T, b.nvec,
+                                   b.dist, b.lvec, b.l0vec, v, b.qc)
+        ks.gather_apply(b.M, b.d_cell, b.active, b.kn, self.reg, b.e_cnt, b.e_own, b.e_mate,
+                        b.qc, v, y)
+
+
+def _dot(batch, a, c, out_key="d"):
+    out = batch.cell_scal[out_key]
+    kk.cell_dot(batch.d0, batch.nd, batch.active, a, c, out)
+    return out.to_numpy().astype(np.float64)
+
+
+def _lincomb(batch, alpha, x, beta, y, out):
+    a = batch.cell_scal["a"]
+    bb = batch.cell_scal["b"]
+    a.from_numpy(np.asarray(alpha, dtype=batch.npf))
+    bb.from_numpy(np.asarray(beta, dtype=batch.npf))
+    kk.lincomb(batch.d_cell, batch.active, a, x, bb, y, out)
+
+
+def _safe_div(a, b):
+    out = np.zeros_like(a)
+    nz = b != 0
+    out[nz] = a[nz] / b[nz]
+    return out
+
+
+def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
+    """Solve K x = rhs per cell (x starts at zero), block-Jacobi preconditioned CG.
+
+    ``rhs`` and ``x`` are (n, 3) ndarrays; ``mask`` the (C,) cells to solve.
+    """
+    w = batch.work
+    r, z, p, q = w["r"], w["z"], w["p"], w["q"]
+    mask = np.asarray(mask, dtype=bool)
+    C = batch.C
+    zeros = np.zeros(C)
+    ones = np.ones(C)
+    batch.set_active(mask)
+    _lincomb(batch, zeros, rhs, zeros, rhs, x)  # x = 0
+    _lincomb(batch, ones, rhs, zeros, rhs, r)  # r = b
+    bnorm = np.sqrt(_dot(batch, r, r))
+    kk.precondition(batch.d_cell, batch.active, batch.Minv, r, z)
+    _lincomb(batch, ones, z, zeros, z, p)
+    rz = _dot(batch, r, z)
+    iters = np.zeros(C, dtype=np.int64)
+    relres = np.zeros(C)
+    act = mask & (bnorm > 0)
+    conv = mask & ~act
+    for _ in range(maxit):
+        if not act.any():
+            break
+        batch.set_active(act)
+        op.apply(p, q)
+        pq = _dot(batch, p, q)
+        alpha = _safe_div(rz, pq)
+        _lincomb(batch, ones, x, alpha, p, x)
+        _lincomb(batch, ones, r, -alpha, q, r)
+        rr = _dot(batch, r, r, "c")
+        iters[act] += 1
+        relres[act] = np.sqrt(rr[act]) / bnorm[act]
+        done = act & ((relres <= rtol) | (pq <= 0))
+        conv |= act & (relres <= rtol)
+        act = act & ~done
+        if not act.any():
+            break
+        batch.set_active(act)
+        kk.precondition(batch.d_cell, batch.active, batch.Minv, r, z)
+        rz_new = _dot(batch, r, z)
+        beta = _safe_div(rz_new, rz)
+        rz = rz_new
+        _lincomb(batch, ones, z, beta, p, p)
+    batch.set_active(mask)
+    return KrylovResult(iters, relres, conv)
+
+
+def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
+    """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero)."""
+    w = batch.work
+    r, rhat, p, v, s, t, z = w["r"], w["rhat"], w["p"], w["v"], w["s"], w["t"], w["z"]
+    phat = w["q"]
+    mask = np.asarray(mask, dtype=bool)
+    C = batch.C
+    zeros, ones = np.zeros(C), np.ones(C)
+    batch.set_active(mask)
+    _lincomb(batch, zeros, rhs, zeros, rhs, x)
+    _lincomb(batch, ones, rhs, zeros, rhs, r)
+    _lincomb(batch, ones, rhs, zeros, rhs, rhat)
+    _lincomb(batch, zeros, rhs, zeros, rhs, p)
+    _lincomb(batch, zeros, rhs, zeros, rhs, v)
+    bnorm = np.sqrt(_dot(batch, r, r))
+    rho = np.ones(C)
+    alpha = np.ones(C)
+    omega = np.ones(C)
+    iters = np.zeros(C, dtype=np.int64)
+    relres = np.zeros(C)
+    act = mask & (bnorm > 0)
+    conv = mask & ~act
+    for _ in range(maxit):
+        if not act.any():
+            break
+        batch.set_active(act)
+        rho_new = _dot(batch, rhat, r)
+        beta = _safe_div(rho_new, rho) * _safe_div(alpha, omega)
+        rho = rho_new
+        _lincomb(batch, ones, p, -omega, v, p)  # p = p - omega v
+        _lincomb(batch, ones, r, beta, p, p)  # p = r + beta p
+        kk.precondition(batch.d_cell, batch.active, batch.Minv, p, phat)
+        op.apply(phat, v)
+        alpha = _safe_div(rho, _dot(batch, rhat, v))
+        _lincomb(batch, ones, r, -alpha, v, s)  # s = r - alpha v
+        _lincomb(batch, ones, x, alpha, phat, x)  # x += alpha phat
+        ss = _dot(batch, s, s, "c")
+        iters[act] += 1
+        relres[act] = np.sqrt(ss[act]) / bnorm[act]
+        early = act & (relres <= rtol)
+        conv |= early
+        act2 = act & ~early
+        if act2.any():
+            batch.set_active(act2)
+            kk.precondition(batch.d_cell, batch.active, batch.Minv, s, z)
+            op.apply(z, t)
+            tt = _dot(batch, t, t, "c")
+            omega = _safe_div(_dot(batch, t, s), tt)
+            _lincomb(batch, ones, x, omega, z, x)  # x += omega z
+            _lincomb(batch, ones, s, -omega, t, r)  # r = s - omega t
+            rr = _dot(batch, r, r, "c")
+            relres[act2] = np.sqrt(rr[act2]) / bnorm[act2]
+            ok = act2 & (relres <= rtol)
+            conv |= ok
+            breakdown = act2 & ((rho == 0) | (omega == 0))
+            act = act2 & ~ok & ~breakdown
+        else:
+            act = act2
+    batch.set_active(mask)
+    return KrylovResult(iters, relres, conv)

@@ -1,0 +1,104 @@
+"""Frozen parameter sets, parsed and validated once (never string-keyed dicts in kernels).
+
+Units: N, mm, MPa; out-of-plane thickness t = 1 mm (DESIGN.md section 2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """Contact law of DESIGN.md section 3 (paper (A.2)-(A.6)).
+
+    Attributes
+    ----------
+    kn, kt : float
+        Normal and tangential spring stiffness per contact of a 1 mm slab, N/mm.
+    phi_deg : float
+        Interparticle friction angle, degrees, in [0, 90).
+    cn, ct : float
+        Bond strengths, MPa. A bond between disks i, j holds at most
+        ``cn * 2 min(r_i, r_j) * t`` N in tension and ``ct * 2 min(r_i, r_j) * t`` N
+        (plus friction) in shear. Zero means no cohesion.
+    """
+
+    kn: float = 50.0
+    kt: float = 35.0
+    phi_deg: float = 25.0
+    cn: float = 0.0
+    ct: float = 0.0
+
+    def __post_init__(self):
+        for name in ("kn", "kt", "phi_deg", "cn", "ct"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"contact parameter {name} must be a finite number, got {v!r}")
+        if self.kn <= 0:
+            raise ValueError(f"normal stiffness kn must be > 0 N/mm, got {self.kn}")
+        if self.kt < 0:
+            raise ValueError(f"tangential stiffness kt must be >= 0 N/mm, got {self.kt}")
+        if not 0.0 <= self.phi_deg < 90.0:
+            raise ValueError(f"friction angle phi must lie in [0, 90) degrees, got {self.phi_deg}")
+        if self.cn < 0 or self.ct < 0:
+            raise ValueError(f"bond strengths cn, ct must be >= 0 MPa, got {self.cn}, {self.ct}")
+
+    @property
+    def mu(self) -> float:
+        """Friction coefficient tan(phi)."""
+        return math.tan(math.radians(self.phi_deg))
+
+    @property
+    def cohesive(self) -> bool:
+        """True when bonds are to be made (either strength above zero)."""
+        return self.cn > 0 or self.ct > 0
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Tolerances and limits of the cell equilibrium solve.
+
+    Attributes
+    ----------
+    tol_eq : float
+        Equilibrium (40) holds when every disk's out-of-balance generalized force
+        |(F1, F2, M/r)| <= tol_eq * (mean |f| over active contacts of its cell).
+    pcg_rtol : float
+        Relative residual reduction asked of each inner PCG solve (inexact Newton).
+    tangent_rtol : float
+        Relative residual of the three condensation solves for the tangent C.
+    max_newton : int
+        Outer (projection / residual) iterations per step before a cell is declared
+        not converged.
+    max_krylov : int
+        Krylov iterations per inner solve.
+    skin : float
+        Neighbour-list skin as a fraction of the mean radius.
+    max_step_fraction : float
+        Largest displacement increment of one disk per outer iteration, as a fraction
+        of its radius (a safeguard for disks far from equilibrium).
+    reg : float
+        Diagonal regularisation of the iteration matrix, relative to kn (handles
+        rattlers and free rotations; the residual itself is exact).
+    """
+
+    tol_eq: float = 1e-8
+    pcg_rtol: float = 1e-3
+    tangent_rtol: float = 1e-10
+    max_newton: int = 200
+    max_krylov: int = 2000
+    skin: float = 0.2
+    max_step_fraction: float = 0.05
+    reg: float = 1e-9
+
+    def __post_init__(self):
+        for name in ("tol_eq", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"solver setting {name} must be a positive number, got {v!r}")
+        for name in ("max_newton", "max_krylov"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"solver setting {name} must be a positive integer, got {v!r}")

@@ -1,0 +1,388 @@
+"""Equilibrium of a batch of cells under a macroscopic strain step, and its tangent.
+
+The step map (paper 3.3, (III)(i)-(vi)): for a step strain dE from the committed state,
+find fluctuations du such that every disk satisfies (40). Each outer iteration
+(i) evaluates trial contact forces by the return mapping of the contact law,
+(ii) forms the out-of-balance force of every disk, (iii) stops the cells whose largest
+residual is below ``tol_eq`` times their mean contact force, and (iv) solves the
+symmetric iteration matrix K_S d = residual by batched PCG (inexact Newton) for the
+others. The consistent tangent C = dSigma/dE (Voigt, engineering shear) is obtained by
+static condensation with the exact Jacobian of the step map: three batched solves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from taichi_gem import kernels_contact as kc
+from taichi_gem import kernels_krylov as kk
+from taichi_gem import kernels_neighbors as kn_
+from taichi_gem import kernels_stiffness as ks
+from taichi_gem.krylov import StiffnessOperator, bicgstab, pcg
+
+VOIGT_UNITS = np.array(
+    [[[1.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]], [[0.0, 0.5], [0.5, 0.0]]]
+)
+
+
+class CellTooSmall(ValueError):
+    """A cell narrower than one interaction range (2 r_max + skin)."""
+
+
+@dataclass
+class StepReport:
+    """Per-cell outcome of one equilibrium solve (arrays of shape (C,))."""
+
+    converged: np.ndarray
+    iterations: np.ndarray
+    krylov_iterations: np.ndarray
+    residual: np.ndarray  # largest disk residual / mean contact force
+    error: np.ndarray  # error bits (kernels_neighbors.ERR_*)
+    rebuilds: int
+
+    @property
+    def all_converged(self) -> bool:
+        return bool(np.all(self.converged))
+
+
+def voigt_to_tensor(ev) -> np.ndarray:
+    """(..., 3) Voigt strain [E11, E22, 2 E12] -> (..., 2, 2) symmetric tensor."""
+    ev = np.asarray(ev, dtype=np.float64)
+    out = np.zeros(ev.shape[:-1] + (2, 2))
+    out[..., 0, 0] = ev[..., 0]
+    out[..., 1, 1] = ev[..., 1]
+    out[..., 0, 1] = out[..., 1, 0] = 0.5 * ev[..., 2]
+    return out
+
+
+def tensor_to_voigt_stress(S) -> np.ndarray:
+    """(..., 2, 2) stress -> (..., 3) Voigt [S11, S22, S12] (symmetric part)."""
+    S = np.asarray(S, dtype=np.float64)
+    return np.stack([S[..., 0, 0], S[..., 1, 1], 0.5 * (S[..., 0, 1] + S[..., 1, 0])], axis=-1)
+
+
+# --------------------------------------------------------------------------- lists
+def trial_cell_matrices(batch) -> np.ndarray:
+    """(C, 2, 2) trial cell matrices H' = (I + dE) H0, mm."""
+    return np.einsum("cab,cbd->cad", np.eye(2) + batch.dE_np, batch.H0_np)
+
+
+def rebuild_neighbours(batch, mask) -> None:
+    """Rebuild the neighbour lists of the masked cells from their trial positions.
+
+    Committed history (tangential forces, bonds) is carried over; the lists grow M
+    (neighbour slots per disk) automatically on overflow.
+    """
+    b = batch
+    mask = np.asarray(mask, dtype=bool)
+    b.set_active(mask)
+    kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff)
+    Hp = trial_cell_matrices(b)
+    area = np.abs(np.linalg.det(Hp))
+    w1 = area / np.linalg.norm(Hp[:, :, 1], axis=1)  # distance between faces s1 = const
+    w2 = area / np.linalg.norm(Hp[:, :, 0], axis=1)
+    skin = b.settings.skin * b.rmean_np
+    cutoff = 2.0 * b.rmax_np + skin
+    small = mask & ((w1 < cutoff) | (w2 < cutoff))
+    if small.any():
+        c = int(np.argmax(small))
+        raise CellTooSmall(
+            f"cell {c} is too small for its disks: width {min(w1[c], w2[c]):.4g} mm "
+            f"< 2 r_max + skin = {cutoff[c]:.4g} mm"
+        )
+    nbx = np.maximum(1, np.floor(w1 / cutoff)).astype(np.int64)
+    nby = np.maximum(1, np.floor(w2 / cutoff)).astype(np.int64)
+    # no more bins than about the disk count
+    nbx = np.minimum(nbx, np.maximum(1, np.ceil(np.sqrt(b.nd_np) * 2))).astype(np.int32)
+    nby = np.minimum(nby, np.maximum(1, np.ceil(np.sqrt(b.nd_np) * 2))).astype(np.int32)
+    nbins = nbx * nby
+    b0 = np.concatenate([[0], np.cumsum(nbins)[:-1]]).astype(np.int32)
+    total = int(nbins.sum())
+    if total > b.bin_capacity:
+        import taichi as ti
+
+        b.bin_capacity = total
+        b.bin_cnt = ti.ndarray(ti.i32, shape=total)
+        b.bin_start = ti.ndarray(ti.i32, shape=total)
+        b.bin_fill = ti.ndarray(ti.i32, shape=total)
+    b.nbx.from_numpy(nbx)
+    b.nby.from_numpy(nby)
+    b.b0.from_numpy(b0)
+    while True:
+        old = _snapshot_entries(b)
+        b.bin_cnt.fill(0)
+        kn_.bin_count(b.d_cell, b.s_eff, b.active, b.nbx, b.nby, b.b0, b.bin_of, b.bin_cnt)
+        kn_.bin_scan(b.b0, b.nbx, b.nby, b.active, b.bin_cnt, b.bin_start, b.bin_fill, b.d0)
+        kn_.bin_fill_items(b.d_cell, b.active, b.bin_of, b.bin_start, b.bin_fill, b.items)
+        kn_.bin_sort(b.b0, b.nbx, b.nby, b.active, b.bin_cnt, b.bin_start, b.items)
+        kn_.find_neighbours(b.M, b.d_cell, b.r, b.s_eff, b.H0, b.dE, b.skin, b.active,
+                            b.nbx, b.nby, b.b0, b.bin_of, b.bin_cnt, b.bin_start, b.items,
+                            b.e_cnt, b.e_j, b.e_k, b.e_own, b.err)
+        err = b.err.to_numpy()
+        if np.any(err[mask] & kn_.ERR_OVERFLOW):
+            _grow_entries(b, old, int(np.ceil(b.M * 1.5)))
+            b.err.from_numpy(err & ~kn_.ERR_OVERFLOW)
+            continue
+        break
+    kn_.find_mates(b.M, b.d_cell, b.active, b.e_cnt, b.e_j, b.e_k, b.e_mate, b.err)
+    kn_.transfer_history(b.M, b.d_cell, b.active, *old, b.e_cnt, b.e_j, b.e_k, b.e_own,
+                         b.T0, b.bond0, b.cnf, b.ctf, b.dref, b.err)
+    s_build = b.s_build.to_numpy()
+    s_build[np.repeat(mask, b.nd_np)] = b.s_eff.to_numpy()[np.repeat(mask, b.nd_np)]
+    b.s_build.from_numpy(s_build)
+    b.H_build_np[mask] = Hp[mask]
+    b.rebuilds += 1
+
+
+def _snapshot_entries(b):
+    """Copies of the layout and committed history, for carrying history to a new list."""
+    import taichi as ti
+
+    if getattr(b, "_old", None) is None or b._old_M != b.M:
+        E = b.n * b.M
+        b._old = (
+            ti.ndarray(ti.i32, shape=b.n), ti.ndarray(ti.i32, shape=E),
+            ti.Vector.ndarray(2, ti.i32, shape=E), ti.ndarray(ti.i32, shape=E),
+            ti.ndarray(b.f, shape=E), ti.ndarray(ti.i32, shape=E), ti.ndarray(b.f, shape=E),
+            ti.ndarray(b.f, shape=E), ti.ndarray(b.f, shape=E),
+        )
+        b._old_M = b.M
+    for dst, src in zip(b._old, (b.e_cnt, b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf,
+                                 b.ctf, b.dref)):
+        dst.copy_from(src)
+    return b._old
+
+
+def _grow_entries(b, old, M_new):
+    """Reallocate the entry arrays with M_new slots per disk, keeping committed history."""
+    M_old = b.M
+    host = [a.to_numpy() for a in old]
+    b._alloc_entries(M_new)
+
+    def widen(a, fill=0):
+        shape = (b.n, M_old) + a.shape[1:]
+        out = np.full((b.n, M_new) + a.shape[1:], fill, dtype=a.dtype)
+        out[:, :M_old] = a.reshape(shape)
+        return out.reshape((b.n * M_new,) + a.shape[1:])
+
+    b.e_cnt.from_numpy(host[0])
+    for arr, h in zip((b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf, b.ctf, b.dref), host[1:]):
+        arr.from_numpy(widen(h))
+    b._old = None
+    _snapshot_entries(b)
+    for dst, src in zip(b._old, (b.e_cnt, b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf,
+                                 b.ctf, b.dref)):
+        dst.copy_from(src)
+
+
+def lists_stale(batch, mask) -> np.ndarray:
+    """(C,) bool: cells whose motion since the last build may have brought new pairs in.
+
+    A pair missing from the list had |l_b| >= r_i + r_j + skin at the build; with F the
+    deformation since then and u~ the non-affine motion, it can touch only if
+    2 max|u~| + (1 - sigma_min(F)) (2 r_max + skin) >= skin.
+    """
+    b = batch
+    b.set_active(mask)
+    kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff)
+    kn_.drift_since_build(b.d_cell, b.s_eff, b.s_build, b.H0, b.dE, b.active, b.drift)
+    drift = b.drift.to_numpy().astype(np.float64)
+    F = np.einsum("cab,cbd->cad", trial_cell_matrices(b), np.linalg.inv(b.H_build_np))
+    smin = np.linalg.svd(F, compute_uv=False)[:, -1]
+    skin = b.settings.skin * b.rmean_np
+    bound = 2.0 * drift + (1.0 - smin) * (2.0 * b.rmax_np + skin)
+    return np.asarray(mask, dtype=bool) & (bound >= 0.999 * skin)
+
+
+# --------------------------------------------------------------------------- contacts
+def update_contacts(batch, mask) -> None:
+    """Trial contact forces and disk residuals of the masked cells."""
+    b = batch
+    b.set_active(mask)
+    kc.update_contacts(b.M, b.d_cell, b.r, b.s, b.du, b.H0, b.dE, b.kn, b.kt, b.mu, b.active,
+                       b.e_cnt, b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf, b.ctf, b.dref,
+                       b.N, b.T, b.status, b.bond, b.nvec, b.dist, b.lvec, b.l0vec,
+                       b.features.bonds)
+    kc.disk_residual(b.M, b.d_cell, b.active, b.e_cnt, b.e_own, b.e_mate, b.N, b.T, b.nvec,
+                     b.res)
+
+
+def residual_stats(batch, mask):
+    """(rmax, fscale, nonfinite) per cell (N, N, bool) for the masked cells."""
+    b = batch
+    b.set_active(mask)
+    kc.cell_residual_stats(b.M, b.d0, b.nd, b.active, b.e_cnt, b.e_own, b.status, b.N, b.T,
+                           b.res, b.rmax, b.fscale, b.nonfinite)
+    return (b.rmax.to_numpy().astype(np.float64), b.fscale.to_numpy().astype(np.float64),
+            b.nonfinite.to_numpy().astype(bool))
+
+
+def compute_stress(batch, mask) -> None:
+    """Sigma (34), fabric (42) and counts of the masked cells from the trial contacts."""
+    b = batch
+    b.set_active(mask)
+    kc.cell_stress_fabric(b.M, b.d0, b.nd, b.active, b.H0, b.dE, b.e_cnt, b.e_own, b.status,
+                          b.N, b.T, b.nvec, b.lvec, b.bond, b.sigma, b.fabric, b.counts)
+
+
+# --------------------------------------------------------------------------- solve
+def set_step(batch, dE, mask) -> None:
+    """Set the trial step strain dE ((C,2,2) tensor, symmetric) of the masked cells."""
+    b = batch
+    mask = np.asarray(mask, dtype=bool)
+    dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2))
+    if not np.all(np.isfinite(dE[mask])):
+        raise ValueError("step strain has non-finite components")
+    if np.max(np.abs(dE[mask] - np.swapaxes(dE[mask], 1, 2)), initial=0.0) > 1e-14:
+        raise ValueError("step strain must be symmetric (give E12 once, tensor component)")
+    b.dE_np[mask] = dE[mask]
+    b.dE.from_numpy(b.dE_np.astype(b.npf))
+
+
+def equilibrate(batch, mask=None) -> StepReport:
+    """Iterate the masked cells to equilibrium (40) at their current trial step strain.
+
+    Starts from the current trial fluctuations du (zero after commit/revert; the last
+    trial's du is a warm start when the step is re-solved). Never raises on
+    non-convergence: the report says which cells failed and why.
+    """
+    b = batch
+    st = b.settings
+    mask = b.mask(mask).astype(bool)
+    C = b.C
+    conv = np.zeros(C, dtype=bool)
+    iters = np.zeros(C, dtype=np.int64)
+    kry = np.zeros(C, dtype=np.int64)
+    resid = np.full(C, np.nan)
+    rebuilds0 = b.rebuilds
+    stale = lists_stale(b, mask)
+    if stale.any():
+        rebuild_neighbours(b, stale)
+    act = mask.copy()
+    op = StiffnessOperator(b, "KS", st.reg)
+    x = b.work["x"]
+    for it in range(st.max_newton + 1):
+        update_contacts(b, act)
+        rmax, fscale, bad = residual_stats(b, act)
+        ratio = np.where(fscale > 0, rmax / np.where(fscale > 0, fscale, 1.0),
+                         np.where(rmax > 0, np.inf, 0.0))
+        resid[act] = ratio[act]
+        done = act & (ratio <= st.tol_eq)
+        conv |= done
+        if np.any(act & bad):
+            b.err_np[act & bad] |= kn_.ERR_NONFINITE
+        act = act & ~done & ~bad
+        if not act.any() or it == st.max_newton:
+            break
+        iters[act] += 1
+        b.set_active(act)
+        ks.block_jacobi(b.M, b.d_cell, b.active, b.kn, b.kt, st.reg, b.e_cnt, b.e_own,
+                        b.e_mate, b.status, b.N, b.nvec, b.dist, b.Minv)
+        kr = pcg(b, op, b.res, x, act, st.pcg_rtol, st.max_krylov)
+        kry[act] += kr.iterations[act]
+        b.set_active(act)
+        kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, x, b.du)
+        kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
+        stale = lists_stale(b, act)
+        if stale.any():
+            rebuild_neighbours(b, stale)
+    failed = mask & ~conv
+    b.err_np[failed & ((b.err_np & kn_.ERR_NONFINITE) == 0)] |= kn_.ERR_NOT_CONVERGED
+    b.err_np |= b.err.to_numpy() & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
+    compute_stress(b, mask)
+    return StepReport(conv[mask] if False else conv, iters, kry, resid, b.err_np.copy(),
+                      b.rebuilds - rebuilds0)
+
+
+def solve_step(batch, dE, mask=None) -> StepReport:
+    """Set the step strain dE ((C,2,2) or (2,2), tensor components) and equilibrate."""
+    m = batch.mask(mask).astype(bool)
+    set_step(batch, dE, m)
+    batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV)
+    return equilibrate(batch, m)
+
+
+# --------------------------------------------------------------------------- tangent
+def tangent(batch, mask=None) -> np.ndarray:
+    """Consistent tangent C = dSigma/dE (C, 3, 3), Voigt [11, 22, 12], engineering shear.
+
+    Static condensation with the final contact status: for each strain component a,
+    solve K_T z_a = dr/dE_a (PCG where K_T is symmetric: no sliding contact, no
+    tangential force and a zero step; BiCGSTAB otherwise), then
+    C[:, a] = dSigma/dE_a + dSigma/du . z_a. Call after a converged solve.
+    """
+    b = batch
+    st = b.settings
+    mask = b.mask(mask).astype(bool)
+    out = np.zeros((b.C, 3, 3))
+    sym = _symmetric_cells(b) & mask
+    op = StiffnessOperator(b, "KT", st.reg)
+    x = b.work["x"]
+    rhs = b.res  # scratch: residual is recomputed by the next update
+    zero = b.work["t"]
+    b.set_active(mask)
+    ks.block_jacobi(b.M, b.d_cell, b.active, b.kn, b.kt, st.reg, b.e_cnt, b.e_own, b.e_mate,
+                    b.status, b.N, b.nvec, b.dist, b.Minv)
+    for a in range(3):
+        b.dEdir.from_numpy(np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)).astype(b.npf))
+        zero.fill(0)
+        b.set_active(mask)
+        ks.exact_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, b.dEdir, 1, b.e_cnt,
+                               b.e_j, b.e_own, b.status, b.N, b.T, b.nvec, b.dist, b.lvec,
+                               b.l0vec, zero, b.qc)
+        ks.gather_apply(b.M, b.d_cell, b.active, b.kn, 0.0, b.e_cnt, b.e_own, b.e_mate, b.qc,
+                        zero, rhs)
+        kk.lincomb(b.d_cell, b.active, _neg_ones(b), rhs, _zeros(b), rhs, rhs)  # rhs = -gather
+        ok = np.zeros(b.C, dtype=bool)
+        if sym.any():
+            kr = pcg(b, op, rhs, x, sym, st.tangent_rtol, st.max_krylov)
+            ok |= kr.converged
+        if (mask & ~sym).any():
+            # x is shared: solve the non-symmetric cells into their own slots only
+            kr2 = bicgstab(b, op, rhs, x, mask & ~sym, st.tangent_rtol, st.max_krylov)
+            ok |= kr2.converged
+        b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
+        b.set_active(mask)
+        kk.remove_mean_translation(b.d0, b.nd, b.active, x)
+        ks.exact_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, b.dEdir, 1, b.e_cnt,
+                               b.e_j, b.e_own, b.status, b.N, b.T, b.nvec, b.dist, b.lvec,
+                               b.l0vec, x, b.qc)
+        ks.cell_stress_linear(b.M, b.d0, b.nd, b.active, b.H0, b.dE, b.dEdir, b.e_cnt, b.e_j,
+                              b.e_own, b.status, b.N, b.T, b.nvec, b.lvec, b.l0vec, b.sigma, x,
+                              b.qc, b.dsigma)
+        out[:, :, a] = tensor_to_voigt_stress(b.dsigma.to_numpy().astype(np.float64))
+    # the residual scratch was overwritten: restore it
+    update_contacts(b, mask)
+    out[~mask] = 0.0
+    return out
+
+
+def _symmetric_cells(b) -> np.ndarray:
+    """Cells whose exact Jacobian is symmetric: zero step, no slip, no tangential force."""
+    M = b.M
+    T = b.T.to_numpy().reshape(b.n, M)
+    status = b.status.to_numpy().reshape(b.n, M)
+    own = b.e_own.to_numpy().reshape(b.n, M)
+    cnt = b.e_cnt.to_numpy()
+    valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0) & (status != 0)
+    bad_disk = np.any(valid & ((np.abs(T) > 0) | (status == 2)), axis=1)
+    du = np.abs(b.du.to_numpy()).max(axis=1)
+    cell = np.repeat(np.arange(b.C), b.nd_np)
+    bad = np.zeros(b.C, dtype=bool)
+    np.logical_or.at(bad, cell, bad_disk | (du > 0))
+    step = np.abs(b.dE_np).reshape(b.C, -1).max(axis=1) > 0
+    return ~bad & ~step
+
+
+def _neg_ones(b):
+    a = b.cell_scal["a"]
+    a.from_numpy(-np.ones(b.C, dtype=b.npf))
+    return a
+
+
+def _zeros(b):
+    z = b.cell_scal["b"]
+    z.from_numpy(np.zeros(b.C, dtype=b.npf))
+    return z

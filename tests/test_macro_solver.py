@@ -1,0 +1,188 @@
+"""macro.solver: Newton convergence order, total-increment trials, bisection and its floor."""
+
+import numpy as np
+import pytest
+
+from macro import (
+    Dirichlet,
+    LinearElastic,
+    Loads,
+    MaterialFailure,
+    MaterialPoint,
+    Pressure,
+    gauss_strain,
+    initial_state,
+    lame_parameters,
+    quadrature,
+    rectangle,
+    solve_path,
+    solve_step,
+)
+
+LAM, MU = lame_parameters(100.0, 0.3)
+
+
+class Cubic:
+    """Hyperelastic test material: Sigma = C E + k E^3 (elementwise on Voigt), exact tangent.
+
+    ``tangent_scale != 1`` returns a deliberately wrong (scaled) tangent. Records every
+    E_step it is given and counts commit/revert calls.
+    """
+
+    def __init__(self, n_gp, k=5.0e4, tangent_scale=1.0):
+        self.n_gp, self.k, self.scale = n_gp, k, tangent_scale
+        self.C = LinearElastic(1, LAM, MU).C
+        self.E = np.zeros((n_gp, 3))
+        self._trial = None
+        self.steps, self.commits, self.reverts = [], 0, 0
+
+    def trial(self, E_step):
+        self.steps.append(np.array(E_step))
+        E = self.E + E_step
+        self._trial = E
+        stress = E @ self.C.T + self.k * E**3
+        tangent = np.broadcast_to(self.C, (self.n_gp, 3, 3)).copy()
+        tangent[:, [0, 1, 2], [0, 1, 2]] += 3 * self.k * E**2
+        return stress, self.scale * tangent
+
+    def commit(self):
+        self.commits += 1
+        self.E, self._trial = self._trial, None
+
+    def revert(self):
+        self.reverts += 1
+        self._trial = None
+
+
+class Fragile(LinearElastic):
+    """Linear elastic, but a trial with a strain increment above ``limit`` fails."""
+
+    def __init__(self, n_gp, limit):
+        super().__init__(n_gp, LAM, MU)
+        self.limit, self.commits, self.reverts = limit, 0, 0
+
+    def trial(self, E_step):
+        size = np.abs(E_step).max()
+        if size > self.limit:
+            raise MaterialFailure(f"increment {size:.3g} > {self.limit:.3g}")
+        return super().trial(E_step)
+
+    def commit(self):
+        self.commits += 1
+        super().commit()
+
+    def revert(self):
+        self.reverts += 1
+        super().revert()
+
+
+def sheared_block(nx=4, ny=4):
+    """Clamped base, top moved down and sideways: a non-uniform strain field."""
+    mesh = rectangle(1.0, 1.0, nx, ny)
+    base = [Dirichlet("bottom", 0, 0.0), Dirichlet("bottom", 1, 0.0)]
+
+    def loading(lam):
+        return Loads(base + [Dirichlet("top", 0, 0.03 * lam), Dirichlet("top", 1, -0.05 * lam)],
+                     [Pressure("right", 0.5 * lam)])
+
+    return mesh, loading
+
+
+def test_protocol_is_satisfied():
+    assert isinstance(LinearElastic(4, LAM, MU), MaterialPoint)
+    assert isinstance(Cubic(4), MaterialPoint)
+
+
+def test_linear_material_converges_in_one_iteration():
+    mesh, loading = sheared_block()
+    material = LinearElastic(mesh.n_gp, LAM, MU)
+    res = solve_step(mesh, material, initial_state(mesh, material), loading(1.0))
+    assert res.converged and res.iterations == 1, (res.message, res.iterations)
+    rel = res.residual_history[-1] / res.reference
+    assert rel < 1e-12, f"relative residual {rel:.3e}"
+
+
+def test_newton_converges_quadratically_with_exact_tangent():
+    mesh, loading = sheared_block()
+    material = Cubic(mesh.n_gp)
+    res = solve_step(mesh, material, initial_state(mesh, material), loading(1.0), rtol=1e-13)
+    assert res.converged, res.message
+    e = np.array(res.residual_history) / res.reference
+    assert len(e) >= 4, f"too few iterations to see an order: {e}"
+    big = e[e > 1e-11]  # above round-off
+    order = np.log(big[2:] / big[1:-1]) / np.log(big[1:-1] / big[:-2])
+    assert len(order) >= 1 and order[-1] > 1.7, f"convergence order {order}, residuals {e}"
+    # the same measure discriminates: a wrong (30 % too stiff) tangent converges linearly
+    wrong = Cubic(mesh.n_gp, tangent_scale=1.3)
+    r2 = solve_step(mesh, wrong, initial_state(mesh, wrong), loading(1.0), max_iter=8)
+    e2 = np.array(r2.residual_history) / r2.reference
+    order2 = np.log(e2[2:] / e2[1:-1]) / np.log(e2[1:-1] / e2[:-2])
+    assert order2[-1] < 1.3, f"wrong tangent gave order {order2}, residuals {e2}"
+
+
+def test_trials_get_the_total_step_increment():
+    """Every trial's E_step is B (u_trial - u_committed); the last one is the returned state."""
+    mesh, loading = sheared_block()
+    material = Cubic(mesh.n_gp)
+    state0 = initial_state(mesh, material)
+    first = solve_step(mesh, material, state0, loading(0.5))
+    material.commit()
+    material.steps.clear()
+    res = solve_step(mesh, material, first.state, loading(1.0))
+    assert res.converged, res.message
+    expected = gauss_strain(quadrature(mesh), res.u - first.u)
+    err = np.abs(material.steps[-1] - expected).max()
+    assert err < 1e-15, f"last trial increment differs from B(u - u_n) by {err:.3e}"
+    sizes = [np.abs(s).max() for s in material.steps]
+    assert min(sizes) > 0.5 * max(sizes), f"trial increments look accumulated: {sizes}"
+
+
+def test_path_is_independent_of_steps_for_hyperelastic_material():
+    mesh, loading = sheared_block()
+    one = solve_path(mesh, Cubic(mesh.n_gp), loading, [1.0], rtol=1e-12)
+    three = solve_path(mesh, Cubic(mesh.n_gp), loading, [0.3, 0.6, 1.0], rtol=1e-12)
+    err = np.abs(one.state.u - three.state.u).max()
+    assert err < 1e-10, f"one step vs three steps: {err:.3e} mm"
+    assert [r.load_factor for r in three.results] == [0.3, 0.6, 1.0], three.results
+
+
+def test_solve_step_reports_failure_without_raising():
+    mesh, loading = sheared_block()
+    material = Fragile(mesh.n_gp, limit=1e-6)
+    res = solve_step(mesh, material, initial_state(mesh, material), loading(1.0))
+    assert not res.converged and "material failure" in res.message, res.message
+    slow = Cubic(mesh.n_gp)
+    res = solve_step(mesh, slow, initial_state(mesh, slow), loading(1.0), max_iter=2)
+    assert not res.converged and "no convergence in 2" in res.message, res.message
+
+
+def test_bisection_recovers_and_commits_only_converged_steps():
+    mesh, loading = sheared_block()
+    reference = solve_step(mesh, m := LinearElastic(mesh.n_gp, LAM, MU), initial_state(mesh, m),
+                           loading(1.0))
+    peak = np.abs(reference.strain).max()
+    material = Fragile(mesh.n_gp, limit=0.3 * peak)
+    state = initial_state(mesh, material)
+    material.reverts = 0  # initial_state reverts its zero-strain trial
+    seen = []
+    path = solve_path(mesh, material, loading, [1.0], state=state,
+                      callback=lambda lam, r: seen.append(lam))
+    assert path.bisections >= 2, f"bisections {path.bisections}"
+    assert material.reverts == path.bisections, (material.reverts, path.bisections)
+    assert material.commits == len(path.substeps) == len(seen), (material.commits, seen)
+    assert seen[-1] == 1.0 and np.all(np.diff(seen) > 0), seen
+    err = np.abs(path.state.u - reference.u).max()
+    assert err < 1e-12, f"bisected path vs one step: {err:.3e} mm"
+    assert np.allclose(material.stress, reference.stress, atol=1e-12), "committed stress differs"
+
+
+def test_bisection_floor_gives_one_line_error():
+    mesh, loading = sheared_block()
+    material = Fragile(mesh.n_gp, limit=1e-9)
+    with pytest.raises(RuntimeError, match=r"load step 1 \(0 -> 1\).*below the floor.*residual"):
+        solve_path(mesh, material, loading, [1.0], min_step=1e-3)
+    try:
+        solve_path(mesh, Fragile(mesh.n_gp, limit=1e-9), loading, [1.0])
+    except RuntimeError as err:
+        assert "\n" not in str(err), str(err)
+    assert material.commits == 0, f"a failed path committed {material.commits} times"
