@@ -113,6 +113,10 @@ class CellBatch:
         self.r_np = np.concatenate([p.r for p in packings]).astype(np.float64)
         self.rmax_np = np.array([p.r.max() for p in packings])
         self.rmean_np = np.array([p.r.mean() for p in packings])
+        self.kn_np = np.array([p.kn for p in params], dtype=np.float64)
+        # rounding noise of a disk's force: positions carry ~eps * L of error (N)
+        eps = float(np.finfo(self.npf).eps)
+        self.force_noise = 100.0 * eps * self.kn_np * np.array([p.cell.max() for p in packings])
         self.bin_capacity = 0
         self._alloc_disks_cells()
         self._alloc_entries(self.M)
@@ -301,6 +305,11 @@ class CellBatch:
         self.H0.from_numpy(self.H0_np.astype(self.npf))
         self.dE.from_numpy(self.dE_np.astype(self.npf))
         self.step_index += 1
+        # the trial arrays now describe the committed state as a zero step (l0 = l)
+        from taichi_gem import solver
+
+        solver.update_contacts(self, mask)
+        solver.compute_stress(self, mask)
 
     def revert(self, cells=None) -> None:
         """Discard the trial state of the (masked) cells (back to the last commit)."""

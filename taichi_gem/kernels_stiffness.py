@@ -2,9 +2,13 @@
 
 Two operators act on a generalized displacement field v (n, 3) (mm: u1, u2, r*omega):
 
-* the *iteration matrix* K_S (symmetric, positive semi-definite): normal springs kn,
-  tangential springs kt on sticking and bonded contacts (none on sliding ones), and the
-  geometric stiffness (N+/|l|) t t^T of compressed contacts. PCG solves with it.
+* the *iteration matrix* K_S (symmetric, positive semi-definite): the paper's spring
+  stiffness (A.15), normal springs kn on every closed contact and tangential springs kt
+  on sticking and bonded ones (none on sliding ones). The geometric term of a compressed
+  contact, -(N/|l|) t t^T, softens and would make K_S indefinite near instability, so it
+  is left to the exact Jacobian; the residual is exact, so the converged state is not
+  affected (the Newton iteration only converges linearly, at a rate of about
+  N/(kn |l|), a few per mille at 0.2 MPa). PCG solves with K_S.
 * the *exact Jacobian* K_T = -d(residual)/d(du) of the trial step map, including the
   rotation of n and t, the T0 terms and dT = sign(T) mu dN on sliding contacts; it is not
   symmetric in general. It gives the consistent tangent C.
@@ -30,8 +34,7 @@ def ks_response(st, Nc, d, n, kn, kt, dl, dW):
     dT = 0.0 * dN
     if st == STICK or st == BONDED:
         dT = -kt * (t.dot(dl) - dW)
-    geo = ti.max(Nc, 0.0) / d * t.dot(dl)
-    dF = dN * n + (geo + dT) * t
+    dF = dN * n + dT * t
     return ti.Vector([dF[0], dF[1], dT])
 
 
@@ -106,8 +109,7 @@ def block_jacobi(
                     n = nvec[e]
                     t = ti.Vector([-n[1], n[0]])
                     kte = kt[c] if (st == STICK or st == BONDED) else 0.0
-                    geo = ti.max(N[e], 0.0) / dist[e]
-                    Kuu = kn[c] * n.outer_product(n) + (kte + geo) * t.outer_product(t)
+                    Kuu = kn[c] * n.outer_product(n) + kte * t.outer_product(t)
                     for a, b in ti.static(ti.ndrange(2, 2)):
                         B[a, b] += Kuu[a, b]
                     B[0, 2] += side * kte * t[0]

@@ -64,7 +64,9 @@ class SolverSettings:
     ----------
     tol_eq : float
         Equilibrium (40) holds when every disk's out-of-balance generalized force
-        |(F1, F2, M/r)| <= tol_eq * (mean |f| over active contacts of its cell).
+        |(F1, F2, M/r)| <= tol_eq * (mean |f| over active contacts of its cell)
+        + 100 eps kn L (the rounding noise of forces in a cell of size L, so that a
+        stress-free cell converges too).
     pcg_rtol : float
         Relative residual reduction asked of each inner PCG solve (inexact Newton).
     tangent_rtol : float

@@ -266,10 +266,9 @@ def equilibrate(batch, mask=None) -> StepReport:
     for it in range(st.max_newton + 1):
         update_contacts(b, act)
         rmax, fscale, bad = residual_stats(b, act)
-        ratio = np.where(fscale > 0, rmax / np.where(fscale > 0, fscale, 1.0),
-                         np.where(rmax > 0, np.inf, 0.0))
+        ratio = rmax / np.where(fscale > 0, fscale, b.kn_np * b.rmean_np)
         resid[act] = ratio[act]
-        done = act & (ratio <= st.tol_eq)
+        done = act & (rmax <= st.tol_eq * fscale + b.force_noise)
         conv |= done
         if np.any(act & bad):
             b.err_np[act & bad] |= kn_.ERR_NONFINITE
@@ -337,12 +336,11 @@ def tangent(batch, mask=None) -> np.ndarray:
         kk.lincomb(b.d_cell, b.active, _neg_ones(b), rhs, _zeros(b), rhs, rhs)  # rhs = -gather
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
-            kr = pcg(b, op, rhs, x, sym, st.tangent_rtol, st.max_krylov)
-            ok |= kr.converged
-        if (mask & ~sym).any():
-            # x is shared: solve the non-symmetric cells into their own slots only
-            kr2 = bicgstab(b, op, rhs, x, mask & ~sym, st.tangent_rtol, st.max_krylov)
-            ok |= kr2.converged
+            ok |= pcg(b, op, rhs, x, sym, st.tangent_rtol, st.max_krylov).converged
+        # non-symmetric cells, and symmetric ones whose K_T is indefinite (PCG failed)
+        rest = mask & ~ok
+        if rest.any():
+            ok |= bicgstab(b, op, rhs, x, rest, st.tangent_rtol, st.max_krylov).converged
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x)

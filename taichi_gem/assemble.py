@@ -1,0 +1,84 @@
+"""Assembled (scipy.sparse) stiffness of one cell: the oracle and the baseline.
+
+The same iteration matrix K_S as :mod:`taichi_gem.kernels_stiffness`, built from a
+cell's contact list with NumPy: per contact the 6x6 block B^T D B with
+B mapping the two disks' generalized displacements (u1, u2, r*omega) to
+(n.dl, t.dl - dW) and D = diag(kn, kt_eff): the paper's (A.15). Used to check the
+matrix-free PCG against a direct solve, and as the loop-over-cells baseline of
+``benchmarks/bench_cell.py``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from taichi_gem.contact_law import BONDED, OPEN, STICK
+
+
+def assemble_ks(n_disks, i, j, status, N, nvec, dist, kn, kt, reg=0.0) -> sp.csr_matrix:
+    """K_S of one cell, (3 n, 3 n) CSR, dofs (u1, u2, r*omega) per disk.
+
+    Parameters
+    ----------
+    n_disks : int
+    i, j : (m,) int
+        Owner and partner disk of each contact (local indices).
+    status : (m,) int
+        Contact status codes of :mod:`taichi_gem.contact_law`.
+    N : (m,) float
+        Normal force, N.
+    nvec : (m, 2) float
+        Unit normal i -> j.
+    dist : (m,) float
+        |l|, mm.
+    kn, kt : float
+        Spring stiffness, N/mm.
+    reg : float
+        reg * kn is added on the diagonal.
+    """
+    m = len(i)
+    keep = status != OPEN
+    i, j, status, N, nvec, dist = i[keep], j[keep], status[keep], N[keep], nvec[keep], dist[keep]
+    m = len(i)
+    n = nvec
+    t = np.column_stack([-n[:, 1], n[:, 0]])
+    # B rows act on [u_i(2), w_i, u_j(2), w_j]
+    B = np.zeros((m, 2, 6))
+    B[:, 0, 0:2] = -n
+    B[:, 0, 3:5] = n
+    B[:, 1, 0:2] = -t
+    B[:, 1, 3:5] = t
+    B[:, 1, 2] = -1.0
+    B[:, 1, 5] = -1.0
+    kte = np.where((status == STICK) | (status == BONDED), kt, 0.0)
+    D = np.zeros((m, 2, 2))
+    D[:, 0, 0] = kn
+    D[:, 1, 1] = kte
+    Ke = np.einsum("mai,mab,mbj->mij", B, D, B)
+    dofs = np.concatenate([3 * i[:, None] + np.arange(3), 3 * j[:, None] + np.arange(3)], axis=1)
+    rows = np.repeat(dofs, 6, axis=1).ravel()
+    cols = np.tile(dofs, (1, 6)).ravel()
+    K = sp.coo_matrix((Ke.ravel(), (rows, cols)), shape=(3 * n_disks, 3 * n_disks)).tocsr()
+    if reg:
+        K = K + reg * kn * sp.identity(3 * n_disks, format="csr")
+    return K
+
+
+def direct_increment(K, rhs) -> np.ndarray:
+    """Solve K x = rhs by sparse LU and remove the mean translation (<u1> = 0, (24))."""
+    x = spla.spsolve(K.tocsc(), rhs).reshape(-1, 3)
+    x[:, :2] -= x[:, :2].mean(axis=0)
+    return x
+
+
+def cell_ks(batch, c, reg=None) -> sp.csr_matrix:
+    """K_S of cell c of a batch, assembled from its current trial contacts."""
+    con = batch.contacts(c)
+    M = batch.M
+    sl = batch.cell_slice(c)
+    reg = batch.settings.reg if reg is None else reg
+    dist = np.linalg.norm(con["l"], axis=1)
+    return assemble_ks(sl.stop - sl.start, con["i"], con["j"], con["status"], con["N"],
+                       con["n"], dist, batch.params[c].kn, batch.params[c].kt, reg)

@@ -1,0 +1,136 @@
+"""A single-cell strain-path run: the contract behind ``taichi-gem rve``.
+
+``run_rve`` applies E = xi * (E11, E22, E12) (tensor components) in equal steps from the
+packing's (equilibrated) state and returns one row per step, the first row the initial
+state. A step that does not converge is reverted and split in halves, down to
+``max_bisections`` levels; below that the run stops with :class:`RveError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from taichi_gem.packing import Packing
+from taichi_gem.params import ContactParams, SolverSettings
+
+COLUMNS = ("xi", "E11", "E22", "E12", "S11", "S22", "S12", "iterations", "residual",
+           "contacts", "sliding", "broken")
+
+
+class RveError(RuntimeError):
+    """The cell could not be brought to equilibrium (one-line message)."""
+
+
+@dataclass
+class RveResult:
+    """Rows of the curve (see COLUMNS), the initial tangent (or None), and the batch."""
+
+    rows: np.ndarray
+    tangent: np.ndarray | None
+    batch: object
+
+    def as_dict(self) -> dict:
+        return {k: self.rows[:, i] for i, k in enumerate(COLUMNS)}
+
+
+def _row(batch, xi, E, iterations, residual):
+    S = batch.stress_voigt()[0]
+    cnt = batch.contact_counts()[0]
+    return [xi, E[0, 0], E[1, 1], E[0, 1], S[0], S[1], S[2], iterations, residual,
+            cnt[0], cnt[1], cnt[2]]
+
+
+def run_rve(
+    packing: Packing,
+    params: ContactParams,
+    direction,
+    xi_end: float,
+    steps: int,
+    settings: SolverSettings = SolverSettings(),
+    want_tangent: bool = False,
+    max_bisections: int = 8,
+    progress=None,
+) -> RveResult:
+    """Run a proportional strain path on one cell.
+
+    Parameters
+    ----------
+    packing : Packing
+    params : ContactParams
+        With cn or ct > 0 every contact of the initial state is bonded (strengths in MPa).
+    direction : (E11, E22, E12)
+        Strain direction, tensor components (E12 not doubled); tension-positive.
+    xi_end : float
+        Final loading parameter; E = xi * direction.
+    steps : int
+        Number of equal steps (>= 1).
+    want_tangent : bool
+        Also compute the 3x3 tangent of the initial state (Voigt, engineering shear).
+    progress : callable or None
+        Called once per finished step.
+    """
+    from taichi_gem.batch import CellBatch
+
+    if steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {steps}")
+    if not np.isfinite(xi_end):
+        raise ValueError(f"--to must be finite, got {xi_end}")
+    d = np.asarray(direction, dtype=np.float64)
+    if d.shape != (3,) or not np.all(np.isfinite(d)):
+        raise ValueError(f"--strain needs three finite numbers E11,E22,E12, got {direction}")
+    D = np.array([[d[0], d[2]], [d[2], d[1]]])
+    batch = CellBatch([packing], params, settings)
+    if params.cohesive:
+        batch.bond_initial_contacts()
+    rep = batch.solve(np.zeros((2, 2)))
+    if not rep.all_converged:
+        raise RveError(
+            f"the initial packing does not reach equilibrium (residual {rep.residual[0]:.3g} "
+            f"of the mean contact force after {rep.iterations[0]} iterations)"
+        )
+    batch.commit()
+    tangent = batch.tangent()[0] if want_tangent else None
+    rows = [_row(batch, 0.0, np.zeros((2, 2)), int(rep.iterations[0]), float(rep.residual[0]))]
+    dxi = xi_end / steps
+    for k in range(1, steps + 1):
+        its, res = _advance(batch, D * dxi, max_bisections, k)
+        rows.append(_row(batch, k * dxi, k * dxi * D, its, res))
+        if progress is not None:
+            progress(k)
+    return RveResult(np.array(rows, dtype=np.float64), tangent, batch)
+
+
+def _advance(batch, dE, levels, k):
+    """Take the step dE, halving it on failure; returns (iterations, residual)."""
+    rep = batch.solve(dE)
+    if rep.all_converged:
+        batch.commit()
+        return int(rep.iterations[0]), float(rep.residual[0])
+    batch.revert()
+    if levels == 0:
+        raise RveError(
+            f"step {k} did not converge even after bisection (residual {rep.residual[0]:.3g} "
+            f"of the mean contact force, error bits {int(rep.error[0])})"
+        )
+    i1, r1 = _advance(batch, 0.5 * dE, levels - 1, k)
+    i2, r2 = _advance(batch, 0.5 * dE, levels - 1, k)
+    return i1 + i2, max(r1, r2)
+
+
+def write_curve(path, result: RveResult) -> None:
+    """CURVE.csv: header and one row per step (stress in MPa, tension-positive)."""
+    ints = {"iterations", "contacts", "sliding", "broken"}
+    with open(path, "w") as fh:
+        fh.write(",".join(COLUMNS) + "\n")
+        for row in result.rows:
+            fh.write(",".join(str(int(v)) if k in ints else repr(float(v))
+                              for k, v in zip(COLUMNS, row)) + "\n")
+
+
+def write_tangent(path, C) -> None:
+    """TANGENT.csv: the 3x3 tangent (MPa), Voigt [11, 22, 12], one row per line."""
+    with open(path, "w") as fh:
+        for row in np.asarray(C):
+            fh.write(",".join(repr(float(v)) for v in row) + "\n")

@@ -1,0 +1,298 @@
+"""The batched cell solver against closed forms, a direct solver, finite differences
+and invariants (DESIGN.md section 3; paper (34), (40), (A.23))."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cells import brute_force_contacts, jammed_hex
+from conftest import tol
+from taichi_gem.assemble import cell_ks, direct_increment
+from taichi_gem.packing import Packing, hexagonal_packing
+from taichi_gem.params import ContactParams, SolverSettings
+
+U11 = np.array([[1.0, 0.0], [0.0, 0.0]])
+U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
+U12 = np.array([[0.0, 0.5], [0.5, 0.0]])  # engineering unit shear
+UNITS = (U11, U22, U12)
+TIGHT = SolverSettings(tol_eq=1e-11, tangent_rtol=1e-12)
+
+
+def batch_of(packings, params=ContactParams(), settings=TIGHT, **kw):
+    from taichi_gem.batch import CellBatch
+
+    return CellBatch(packings, params, settings, **kw)
+
+
+def equilibrated(packings, params=ContactParams(), settings=TIGHT, **kw):
+    b = batch_of(packings, params, settings, **kw)
+    rep = b.solve(np.zeros((2, 2)))
+    assert rep.all_converged, f"initial equilibrium failed: {rep}"
+    b.commit()
+    return b
+
+
+def fd_tangent(b, h=1e-6, cell=0):
+    """Central finite differences of Sigma (Voigt) for the three unit strains."""
+    C = np.zeros((3, 3))
+    for a, U in enumerate(UNITS):
+        b.solve(h * U)
+        sp = b.stress_voigt()[cell]
+        b.revert()
+        b.solve(-h * U)
+        sm = b.stress_voigt()[cell]
+        b.revert()
+        C[:, a] = (sp - sm) / (2 * h)
+    return C
+
+
+# ------------------------------------------------------------------ closed form
+@pytest.mark.parametrize("nx,ny,kn,kt", [(4, 4, 50.0, 35.0), (6, 8, 100.0, 70.0), (4, 2, 50.0, 0.0)])
+def test_bonded_hexagonal_tangent_is_the_closed_form(ti_runtime, nx, ny, kn, kt):
+    b = batch_of([hexagonal_packing(nx, ny, 0.5)],
+                 ContactParams(kn=kn, kt=kt, phi_deg=25, cn=1.0, ct=1.0))
+    b.bond_initial_contacts()
+    assert b.contact_counts()[0, 0] == 3 * nx * ny, "every disk has six bonded contacts"
+    C = b.tangent()[0]
+    lam = math.sqrt(3) / 4 * (kn - kt)
+    mu = math.sqrt(3) / 4 * (kn + kt)
+    Cex = np.array([[lam + 2 * mu, lam, 0], [lam, lam + 2 * mu, 0], [0, 0, mu]])
+    err = np.abs(C - Cex).max() / np.abs(Cex).max()
+    assert err < tol(1e-8, 1e-5), f"tangent {C} vs closed form {Cex}: rel err {err:.2e}"
+
+
+# ------------------------------------------------------------------ oracles
+def test_pcg_increment_equals_direct_solve(ti_runtime):
+    from taichi_gem import kernels_stiffness as ks
+    from taichi_gem import solver
+    from taichi_gem.krylov import StiffnessOperator, pcg
+
+    b = batch_of([jammed_hex(6, 6, seed=3)])
+    solver.set_step(b, 1e-4 * U11 + 2e-4 * U12, np.ones(1, bool))
+    solver.update_contacts(b, np.ones(1, bool))
+    st = b.settings
+    b.set_active(np.ones(1, np.int32))
+    ks.block_jacobi(b.M, b.d_cell, b.active, b.kn, b.kt, st.reg, b.e_cnt, b.e_own, b.e_mate,
+                    b.status, b.N, b.nvec, b.dist, b.Minv)
+    rhs = b.res.to_numpy().astype(np.float64)
+    kr = pcg(b, StiffnessOperator(b, "KS", st.reg), b.res, b.work["x"], np.ones(1, bool),
+             1e-13, 5000)
+    assert kr.converged[0], f"PCG did not converge: {kr}"
+    x = b.work["x"].to_numpy().astype(np.float64)
+    x[:, :2] -= x[:, :2].mean(axis=0)
+    K = cell_ks(b, 0)
+    xd = direct_increment(K, rhs.ravel())
+    err = np.abs(x - xd).max() / np.abs(xd).max()
+    assert err < tol(1e-9, 1e-4), f"PCG vs spsolve: rel err {err:.2e} after {kr.iterations[0]} its"
+    # and the assembled matrix is the operator itself: K x = rhs
+    assert np.abs(K @ xd.ravel() - rhs.ravel()).max() < 1e-9 * np.abs(rhs).max()
+
+
+def test_tangent_matches_finite_differences_on_a_prestressed_cell(ti_runtime):
+    b = equilibrated([jammed_hex(6, 6, seed=1)])
+    S = b.stress_voigt()[0]
+    assert -S[0] > 0.5, f"cell must be prestressed, S = {S}"
+    C = b.tangent()[0]
+    Cfd = fd_tangent(b)
+    err = np.abs(C - Cfd).max() / np.abs(Cfd).max()
+    assert err < tol(1e-6, 1e-3), f"C {C}\nFD {Cfd}\nrel err {err:.2e}"
+    # geometric (initial-stress) terms are present and large enough to matter
+    kn, kt = 50.0, 35.0
+    lam0 = math.sqrt(3) / 4 * (kn - kt)
+    assert abs(C[0, 1] - lam0) / lam0 > 0.05, f"C12 {C[0,1]} shows no initial-stress term"
+
+
+def test_tangent_after_a_loaded_step_matches_finite_differences(ti_runtime):
+    """At a converged trial with tangential history the Jacobian is non-symmetric."""
+    b = equilibrated([jammed_hex(6, 6, seed=2)], ContactParams(phi_deg=89.0))
+    b.solve(2e-4 * U12 - 1e-4 * U11)
+    b.commit()
+    C = b.tangent()[0]
+    Cfd = fd_tangent(b)
+    err = np.abs(C - Cfd).max() / np.abs(Cfd).max()
+    assert err < tol(1e-6, 1e-3), f"C {C}\nFD {Cfd}\nrel err {err:.2e}"
+
+
+def test_contacts_and_stress_match_a_brute_force_search(ti_runtime):
+    """Frictionless: N = kn * overlap from positions alone; Sigma (34) and (40) recomputed."""
+    kn = 50.0
+    b = equilibrated([jammed_hex(6, 6, seed=4)], ContactParams(kn=kn, phi_deg=0.0))
+    b.solve(-3e-4 * U22)
+    x = b.positions()
+    H = (np.eye(2) - 3e-4 * U22) @ b.H0_np[0]
+    ref = brute_force_contacts(x, b.r_np, H, kn)
+    con = b.contacts(0)
+    assert len(ref) == len(con["N"]), f"{len(ref)} pressed pairs vs {len(con['N'])} contacts"
+    S = np.zeros((2, 2))
+    res = np.zeros((len(b.r_np), 2))
+    for i, j, l, N in ref:
+        f = N * l / np.linalg.norm(l)
+        S -= np.outer(f, l)
+        res[i] -= f
+        res[j] += f
+    S /= abs(np.linalg.det(H))
+    assert np.allclose(np.sort(con["N"]), np.sort([c[3] for c in ref]), rtol=1e-9, atol=1e-14)
+    assert np.allclose(b.stress()[0], S, rtol=1e-9, atol=1e-14), f"{b.stress()[0]} vs {S}"
+    fmean = np.mean([c[3] for c in ref])
+    assert np.abs(res).max() < 1e-9 * fmean, f"equilibrium (40) violated: {np.abs(res).max():.2e} N"
+
+
+# ------------------------------------------------------------------ invariants
+def test_equilibrium_and_symmetry_at_every_converged_step(ti_runtime):
+    b = equilibrated([jammed_hex(6, 6, seed=5)])
+    for k in range(5):
+        rep = b.solve(-2e-4 * U22 + 1e-4 * U12)
+        assert rep.all_converged, f"step {k}: {rep}"
+        res = np.abs(b.res.to_numpy()).max()
+        fbar = np.abs(b.contacts(0)["N"]).mean()
+        assert res <= 1e-11 * fbar * 1.01, f"step {k}: residual {res:.2e} N vs {fbar:.3g} N"
+        # Sigma (34) is symmetric up to the overlap term: with moment balance of every
+        # disk, sum_c l x f = -sum_c delta_c T_c (the arms are r_i, r_j, not |l|)
+        S = b.stress()[0]
+        con = b.contacts(0)
+        d = np.linalg.norm(con["l"], axis=1)
+        delta = b.r_np[con["i"]] + b.r_np[con["j"]] - d
+        area = abs(np.linalg.det((np.eye(2) + b.dE_np[0]) @ b.H0_np[0]))
+        skew = S[0, 1] - S[1, 0]
+        expect = -np.sum(delta * con["T"]) / area
+        assert abs(expect) > 0 and abs(skew - expect) < 1e-9 * np.abs(S).max(), \
+            f"step {k}: skew part {skew:.3e} vs overlap term {expect:.3e}"
+        b.commit()
+
+
+def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
+    a = jammed_hex(6, 6, seed=6)
+    others = [jammed_hex(4, 6, seed=7), hexagonal_packing(4, 4, 0.5), jammed_hex(8, 6, seed=8)]
+    params = [ContactParams(), ContactParams(kn=80.0, kt=20.0, phi_deg=10.0),
+              ContactParams(), ContactParams(phi_deg=40.0)]
+    dE = -3e-4 * U22 + 2e-4 * U12
+    alone = equilibrated([a])
+    alone.solve(dE)
+    mixed = equilibrated([others[0], a, others[1], others[2]],
+                         [params[1], params[0], params[2], params[3]])
+    steps = np.zeros((4, 2, 2))
+    steps[:] = 5e-4 * U11  # different loads for the other cells
+    steps[1] = dE
+    mixed.solve(steps)
+    assert np.array_equal(alone.stress()[0], mixed.stress()[1]), "stress depends on the batch"
+    sl = mixed.cell_slice(1)
+    assert np.array_equal(alone.du.to_numpy(), mixed.du.to_numpy()[sl]), "du depends on the batch"
+    assert np.array_equal(alone.tangent()[0], mixed.tangent()[1]), "tangent depends on the batch"
+
+
+def test_same_inputs_same_outputs(ti_runtime):
+    out = []
+    for _ in range(2):
+        b = equilibrated([jammed_hex(6, 6, seed=9)])
+        b.solve(-5e-4 * U22)
+        out.append((b.stress().copy(), b.du.to_numpy().copy()))
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
+def test_rigid_wrap_of_a_disk_changes_nothing(ti_runtime):
+    """Moving a disk by a whole cell vector is the same packing (periodicity, rule 5)."""
+    p = jammed_hex(6, 6, seed=10)
+    x = p.x.copy()
+    x[3] += p.cell * np.array([1.0, -2.0])
+    b1 = equilibrated([p])
+    b2 = equilibrated([Packing(x, p.r, p.cell)])
+    assert np.allclose(b1.stress(), b2.stress(), rtol=1e-10, atol=1e-14)
+
+
+# ------------------------------------------------------------------ friction and bonds
+def test_sliding_contacts_carry_exactly_tan_phi_times_N(ti_runtime):
+    phi = 5.0
+    mu = math.tan(math.radians(phi))
+    b = equilibrated([jammed_hex(6, 6, seed=11)], ContactParams(phi_deg=phi))
+    slid = 0
+    for k in range(6):
+        rep = b.solve(1e-3 * U12)
+        assert rep.all_converged, f"shear step {k}: {rep}"
+        con = b.contacts(0)
+        s = con["status"] == 2
+        slid += int(s.sum())
+        assert np.allclose(np.abs(con["T"][s]), mu * con["N"][s], rtol=1e-13, atol=0)
+        assert np.all(np.abs(con["T"]) <= mu * con["N"] * (1 + 1e-13)), "outside the Coulomb cone"
+        b.commit()
+    assert slid > 0, "the shear path never made a contact slide"
+
+
+@pytest.mark.parametrize("mode,dE,cn,ct", [("tension", 4e-4 * U11, 0.02, 1.0),
+                                           ("shear", 1e-3 * U12, 1.0, 0.02)])
+def test_bonds_break_at_their_strength_and_record_the_mode(ti_runtime, mode, dE, cn, ct):
+    mu = math.tan(math.radians(25))
+    b = batch_of([hexagonal_packing(4, 4, 0.5)],
+                 ContactParams(kn=50, kt=35, phi_deg=25, cn=cn, ct=ct))
+    b.bond_initial_contacts()
+    limit_n, limit_t = cn * 1.0, ct * 1.0  # c * 2 r_min * t with r = 0.5 mm, t = 1 mm
+    for k in range(40):
+        rep = b.solve(dE)
+        assert rep.all_converged, f"{mode} step {k}: {rep}"
+        con = b.contacts(0)
+        held = con["bond"] == 1
+        assert np.all(con["N"][held] >= -limit_n * (1 + 1e-12)), "bond carries more than cn"
+        assert np.all(np.abs(con["T"][held]) <= mu * con["N"][held] + limit_t * (1 + 1e-12)), \
+            "bond carries more than ct + mu N"
+        b.commit()
+        if b.cracks:
+            break
+    assert b.cracks, f"no bond broke in {mode}"
+    rows = np.concatenate(b.cracks)
+    modes = set(rows[:, 4].astype(int))
+    assert modes == {1 if mode == "tension" else 2}, f"{mode} loading broke bonds in modes {modes}"
+    assert b.contact_counts()[0, 2] == len(rows), "broken count and crack log disagree"
+
+
+# ------------------------------------------------------------------ stress cases
+def test_rattler_is_handled(ti_runtime):
+    p = jammed_hex(6, 6, seed=12)
+    # a small disk in a void between three lattice disks touches nobody
+    x = np.vstack([p.x, p.x[0] + np.array([0.5, 0.2887])])
+    r = np.append(p.r, 0.05)
+    b = equilibrated([Packing(x, r, p.cell)])
+    rep = b.solve(-1e-3 * U22)
+    assert rep.all_converged and np.all(np.isfinite(b.du.to_numpy()))
+    assert np.abs(b.du.to_numpy()[-1]).max() < 1e-3, "the rattler was flung away"
+
+
+def test_cell_losing_all_contacts_in_extension(ti_runtime):
+    b = equilibrated([jammed_hex(6, 6, seed=13)])
+    rep = b.solve(0.05 * (U11 + U22))
+    assert rep.all_converged, rep
+    assert b.contact_counts()[0, 0] == 0 and np.all(b.stress() == 0.0)
+
+
+@pytest.mark.parametrize("params", [ContactParams(phi_deg=0.0), ContactParams(kt=0.0),
+                                    ContactParams(phi_deg=89.0), ContactParams(kt=50.0)])
+def test_extreme_contact_parameters_converge(ti_runtime, params):
+    b = equilibrated([jammed_hex(6, 6, seed=14)], params)
+    for k in range(3):
+        rep = b.solve(-5e-4 * U22 + 5e-4 * U12)
+        assert rep.all_converged, f"{params}: step {k}: {rep}"
+        assert np.all(np.isfinite(b.stress()))
+        b.commit()
+
+
+def test_one_huge_step_ends_converged_or_reports(ti_runtime):
+    b = equilibrated([jammed_hex(6, 6, seed=15)])
+    rep = b.solve(-0.02 * U22 + 0.02 * U12)
+    assert np.all(np.isfinite(b.stress())), "NaN stress"
+    if not rep.all_converged:
+        assert rep.error[0] != 0, "a failed cell must carry an error bit"
+    else:
+        con = b.contacts(0)
+        fbar = np.mean(np.hypot(con["N"], con["T"]))
+        assert rep.residual[0] <= 1e-11 + b.force_noise[0] / fbar, rep
+
+
+def test_bad_inputs_are_refused(ti_runtime):
+    with pytest.raises(ValueError, match="overlap"):
+        batch_of([Packing([[0.5, 0.5], [0.6, 0.5]], [0.5, 0.5], [3.0, 3.0])])
+    with pytest.raises(ValueError, match="kn"):
+        ContactParams(kn=-1.0)
+    with pytest.raises(ValueError, match="friction angle"):
+        ContactParams(phi_deg=90.0)
+    b = batch_of([jammed_hex(4, 4)])
+    with pytest.raises(ValueError, match="symmetric"):
+        b.solve(np.array([[0.0, 1e-3], [0.0, 0.0]]))
