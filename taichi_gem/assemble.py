@@ -82,3 +82,31 @@ def cell_ks(batch, c, reg=None) -> sp.csr_matrix:
     dist = np.linalg.norm(con["l"], axis=1)
     return assemble_ks(sl.stop - sl.start, con["i"], con["j"], con["status"], con["N"],
                        con["n"], dist, batch.params[c].kn, batch.params[c].kt, reg)
+
+
+def cell_kt(batch, c, reg=None) -> sp.csr_matrix:
+    """Exact Jacobian K_T of cell c assembled from the per-entry blocks J_e.
+
+    (K v)_i = sum_e J_e (v_j[:2] - v_i[:2], v_i[2] + v_j[2]) + reg kn v_i, so block (i, i)
+    gets J_e S and block (i, j) gets J_e, with S = diag(-1, -1, 1). Call after
+    :func:`taichi_gem.solver.prepare_operators`.
+    """
+    M = batch.M
+    sl = batch.cell_slice(c)
+    n = sl.stop - sl.start
+    E = slice(sl.start * M, sl.stop * M)
+    cnt = batch.e_cnt.to_numpy()[sl]
+    J = batch.kt_J.to_numpy()[E].reshape(n, M, 3, 3).astype(np.float64)
+    jj = batch.e_j.to_numpy()[E].reshape(n, M) - sl.start
+    valid = np.arange(M)[None, :] < cnt[:, None]
+    ii, qq = np.nonzero(valid)
+    Je = J[ii, qq]
+    S = np.diag([-1.0, -1.0, 1.0])
+    blocks = np.concatenate([Je @ S, Je])
+    bi = np.concatenate([ii, ii])
+    bj = np.concatenate([ii, jj[ii, qq]])
+    rows = (3 * bi[:, None, None] + np.arange(3)[None, :, None]) + 0 * np.arange(3)[None, None, :]
+    cols = (3 * bj[:, None, None] + np.arange(3)[None, None, :]) + 0 * np.arange(3)[None, :, None]
+    K = sp.coo_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, 3 * n))
+    reg = batch.settings.reg if reg is None else reg
+    return (K + reg * batch.params[c].kn * sp.identity(3 * n)).tocsr()

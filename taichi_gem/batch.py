@@ -145,6 +145,7 @@ class CellBatch:
         self.s = _vec(n, 2, f)
         self.theta = _sca(n, f)
         self.du = _vec(n, 3, f)
+        self.du_prev = _vec(n, 3, f)
         self.res = _vec(n, 3, f)
         self.Minv = _mat(n, 3, 3, f)
         self.s_eff = _vec(n, 2, f)
@@ -200,6 +201,9 @@ class CellBatch:
         self.lvec = _vec(E, 2, f)
         self.l0vec = _vec(E, 2, f)
         self.qc = _vec(E, 3, f)
+        self.ks_n = _vec(E, 2, f)
+        self.ks_k = _vec(E, 2, f)
+        self.kt_J = _mat(E, 3, 3, f)
 
     def _load(self, packings, params):
         npf = self.npf

@@ -21,6 +21,7 @@ ERR_LOST_CONTACT = 4  # a bonded or loaded contact fell out of the list
 ERR_NONFINITE = 8  # NaN or inf in a residual
 ERR_NOT_CONVERGED = 16  # equilibrium not reached in max_newton iterations
 ERR_KRYLOV = 32  # a tangent solve did not converge
+ERR_STALLED = 64  # equilibrium iteration stopped making progress
 
 
 @ti.kernel

@@ -4,7 +4,9 @@ Two operators act on a generalized displacement field v (n, 3) (mm: u1, u2, r*om
 
 * the *iteration matrix* K_S (symmetric, positive semi-definite): the paper's spring
   stiffness (A.15), normal springs kn on every closed contact and tangential springs kt
-  on sticking and bonded ones (none on sliding ones). The geometric term of a compressed
+  on sticking and bonded ones; sliding contacts keep slip_factor * kt (the elastic
+  predictor when slip_factor = 1: dropping it leaves disks whose contacts all slide
+  without rotational stiffness, and the Newton step then flies off along those modes). The geometric term of a compressed
   contact, -(N/|l|) t t^T, softens and would make K_S indefinite near instability, so it
   is left to the exact Jacobian; the residual is exact, so the converged state is not
   affected (the Newton iteration only converges linearly, at a rate of about
@@ -27,40 +29,9 @@ from taichi_gem.kernels_contact import contact_force
 
 
 @ti.func
-def ks_response(st, Nc, d, n, kn, kt, dl, dW):
-    """Linearized response (dF_j, dT) of one contact under K_S for relative motion dl, dW."""
-    t = ti.Vector([-n[1], n[0]])
-    dN = -kn * n.dot(dl)
-    dT = 0.0 * dN
-    if st == STICK or st == BONDED:
-        dT = -kt * (t.dot(dl) - dW)
-    dF = dN * n + dT * t
-    return ti.Vector([dF[0], dF[1], dT])
-
-
-@ti.kernel
-def ks_contact_stage(
-    M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
-    kn: ti.types.ndarray(), kt: ti.types.ndarray(),
-    e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_own: ti.types.ndarray(),
-    status: ti.types.ndarray(), N: ti.types.ndarray(), nvec: ti.types.ndarray(),
-    dist: ti.types.ndarray(), v: ti.types.ndarray(), qc: ti.types.ndarray(),
-):
-    """Stage 1 of K_S v: per owner entry the response q = (dF_j, dT) (N)."""
-    for i in range(d_cell.shape[0]):
-        c = d_cell[i]
-        if active[c] != 0:
-            for q in range(e_cnt[i]):
-                e = i * M + q
-                if e_own[e] != 0:
-                    out = ti.Vector([0.0, 0.0, 0.0])
-                    st = status[e]
-                    if st != OPEN:
-                        j = e_j[e]
-                        dl = ti.Vector([v[j][0] - v[i][0], v[j][1] - v[i][1]])
-                        dW = v[i][2] + v[j][2]
-                        out = ks_response(st, N[e], dist[e], nvec[e], kn[c], kt[c], dl, dW)
-                    qc[e] = out
+def ks_tangential(st, kt, slip_factor):
+    """Tangential spring of the iteration matrix: kt, or slip_factor * kt when sliding."""
+    return kt if (st == STICK or st == BONDED) else slip_factor * kt
 
 
 @ti.kernel
@@ -83,41 +54,6 @@ def gather_apply(
                     g = qc[e_mate[e]]
                     acc += ti.Vector([-g[0], -g[1], g[2]])
             y[i] = acc
-
-
-@ti.kernel
-def block_jacobi(
-    M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
-    kn: ti.types.ndarray(), kt: ti.types.ndarray(), reg: float,
-    e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
-    status: ti.types.ndarray(), N: ti.types.ndarray(), nvec: ti.types.ndarray(),
-    dist: ti.types.ndarray(), Minv: ti.types.ndarray(),
-):
-    """Inverse of each disk's 3x3 diagonal block of K_S (+ reg*kn*I): the preconditioner."""
-    for i in range(d_cell.shape[0]):
-        c = d_cell[i]
-        if active[c] != 0:
-            B = reg * kn[c] * ti.Matrix.identity(float, 3)
-            for q in range(e_cnt[i]):
-                e = i * M + q
-                side = 1.0  # +1: i owns the contact (is disk a), -1: i is disk b
-                if e_own[e] == 0:
-                    e = e_mate[e]
-                    side = -1.0
-                st = status[e]
-                if st != OPEN:
-                    n = nvec[e]
-                    t = ti.Vector([-n[1], n[0]])
-                    kte = kt[c] if (st == STICK or st == BONDED) else 0.0
-                    Kuu = kn[c] * n.outer_product(n) + kte * t.outer_product(t)
-                    for a, b in ti.static(ti.ndrange(2, 2)):
-                        B[a, b] += Kuu[a, b]
-                    B[0, 2] += side * kte * t[0]
-                    B[1, 2] += side * kte * t[1]
-                    B[2, 0] += side * kte * t[0]
-                    B[2, 1] += side * kte * t[1]
-                    B[2, 2] += kte
-            Minv[i] = B.inverse()
 
 
 @ti.func
@@ -203,3 +139,133 @@ def cell_stress_linear(
                         df = ti.Vector([qc[e][0], qc[e][1]])
                         S -= df.outer_product(lvec[e]) + f.outer_product(dl)
             dsigma[c] = S / area - sigma[c] * (F.inverse() @ G).trace()
+
+
+# ----------------------------------------------------------------------------------
+# Per-entry operator coefficients and the fused per-disk matvecs.
+#
+# Every entry e of disk i (partner j) stores its contact's linear response in i's own
+# frame, so that (K v)_i = reg kn v_i + sum_e J_e (v_j[:2] - v_i[:2], v_i[2] + v_j[2]).
+# For the owner J_e is the owner-frame block J; for the other disk it is S J S with
+# S = diag(-1, -1, 1) (the branch vector reversed). K_S needs only (n_i, kn_e, kt_e):
+# J = [[-kn n n^T - kt t t^T, kt t], [-kt t^T, kt]] with n_i pointing from i to j.
+
+
+@ti.func
+def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu):
+    """3x3 owner-frame block J with (df_j, dT) = J (dl, dW); see exact_response."""
+    t = ti.Vector([-n[1], n[0]])
+    J = ti.Matrix.zero(float, 3, 3)
+    if st != OPEN:
+        ddl = ti.Vector([0.0, 0.0])  # d(dT)/d(dl)
+        ddw = 0.0  # d(dT)/d(dW)
+        if st == SLIP:
+            ddl = -(mu if Tc > 0.0 else -mu) * kn * n
+        else:
+            ddl = -kt * (1.0 - n.dot(l - l0) / d) * t
+            ddw = kt
+        Juu = (-kn * n.outer_product(n) + (Nc / d) * t.outer_product(t)
+               - (Tc / d) * n.outer_product(t) + t.outer_product(ddl))
+        for a, b in ti.static(ti.ndrange(2, 2)):
+            J[a, b] = Juu[a, b]
+        J[0, 2] = t[0] * ddw
+        J[1, 2] = t[1] * ddw
+        J[2, 0] = ddl[0]
+        J[2, 1] = ddl[1]
+        J[2, 2] = ddw
+    return J
+
+
+@ti.kernel
+def operator_coefficients(
+    M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
+    kn: ti.types.ndarray(), kt: ti.types.ndarray(), mu: ti.types.ndarray(),
+    reg: float, slip_factor: float,
+    e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
+    status: ti.types.ndarray(), N: ti.types.ndarray(), T: ti.types.ndarray(),
+    nvec: ti.types.ndarray(), dist: ti.types.ndarray(), lvec: ti.types.ndarray(),
+    l0vec: ti.types.ndarray(),
+    ks_n: ti.types.ndarray(), ks_k: ti.types.ndarray(), kt_J: ti.types.ndarray(),
+    Minv: ti.types.ndarray(),
+):
+    """Per entry, in its disk's frame: K_S coefficients, exact block J_e; and the
+    inverse of each disk's 3x3 diagonal block of K_S + reg kn I (block Jacobi)."""
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            B = reg * kn[c] * ti.Matrix.identity(float, 3)
+            for q in range(e_cnt[i]):
+                e = i * M + q
+                o = e
+                sg = 1.0
+                if e_own[e] == 0:
+                    o = e_mate[e]
+                    sg = -1.0
+                st = status[o]
+                n = sg * nvec[o]
+                t = ti.Vector([-n[1], n[0]])
+                kne = kn[c] if st != OPEN else 0.0
+                kte = ks_tangential(st, kt[c], slip_factor) if st != OPEN else 0.0
+                ks_n[e] = n
+                ks_k[e] = ti.Vector([kne, kte])
+                J = exact_block(st, N[o], T[o], dist[o], nvec[o], lvec[o], l0vec[o],
+                                kn[c], kt[c], mu[c])
+                if sg < 0.0:
+                    S = ti.Matrix([[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+                    J = S @ J @ S
+                kt_J[e] = J
+                Kuu = kne * n.outer_product(n) + kte * t.outer_product(t)
+                for a, b in ti.static(ti.ndrange(2, 2)):
+                    B[a, b] += Kuu[a, b]
+                B[0, 2] += kte * t[0]
+                B[1, 2] += kte * t[1]
+                B[2, 0] += kte * t[0]
+                B[2, 1] += kte * t[1]
+                B[2, 2] += kte
+            Minv[i] = B.inverse()
+
+
+@ti.kernel
+def apply_ks(
+    M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
+    kn: ti.types.ndarray(), reg: float, e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
+    ks_n: ti.types.ndarray(), ks_k: ti.types.ndarray(),
+    v: ti.types.ndarray(), y: ti.types.ndarray(),
+):
+    """y = K_S v, one pass per disk (gather; no intermediate array)."""
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            vi = v[i]
+            acc = reg * kn[c] * vi
+            for q in range(e_cnt[i]):
+                e = i * M + q
+                vj = v[e_j[e]]
+                n = ks_n[e]
+                k = ks_k[e]
+                t = ti.Vector([-n[1], n[0]])
+                dl = ti.Vector([vj[0] - vi[0], vj[1] - vi[1]])
+                g = t.dot(dl) - (vi[2] + vj[2])
+                fn = k[0] * n.dot(dl)
+                ft = k[1] * g
+                acc += ti.Vector([-fn * n[0] - ft * t[0], -fn * n[1] - ft * t[1], -ft])
+            y[i] = acc
+
+
+@ti.kernel
+def apply_kt(
+    M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
+    kn: ti.types.ndarray(), reg: float, e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
+    kt_J: ti.types.ndarray(), v: ti.types.ndarray(), y: ti.types.ndarray(),
+):
+    """y = K_T v (exact Jacobian), one pass per disk."""
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            vi = v[i]
+            acc = reg * kn[c] * vi
+            for q in range(e_cnt[i]):
+                e = i * M + q
+                vj = v[e_j[e]]
+                acc += kt_J[e] @ ti.Vector([vj[0] - vi[0], vj[1] - vi[1], vi[2] + vj[2]])
+            y[i] = acc

@@ -30,7 +30,9 @@ class StiffnessOperator:
     """y = K v for the batch's current trial contacts.
 
     kind 'KS': symmetric iteration matrix; kind 'KT': exact Jacobian of the step map.
-    ``reg`` adds reg * kn * v (rattlers, free rotations).
+    ``reg`` adds reg * kn * v (rattlers, free rotations). The per-entry coefficients
+    must be current: :func:`taichi_gem.solver.prepare_operators` after every contact
+    update.
     """
 
     def __init__(self, batch, kind: str, reg: float):
@@ -43,14 +45,10 @@ class StiffnessOperator:
     def apply(self, v, y):
         b = self.b
         if self.kind == "KS":
-            ks.ks_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.e_cnt, b.e_j, b.e_own,
-                                b.status, b.N, b.nvec, b.dist, v, b.qc)
+            ks.apply_ks(b.M, b.d_cell, b.active, b.kn, self.reg, b.e_cnt, b.e_j, b.ks_n,
+                        b.ks_k, v, y)
         else:
-            ks.exact_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, b.dEdir, 0,
-                                   b.e_cnt, b.e_j, b.e_own, b.status, b.N, b.T, b.nvec,
-                                   b.dist, b.lvec, b.l0vec, v, b.qc)
-        ks.gather_apply(b.M, b.d_cell, b.active, b.kn, self.reg, b.e_cnt, b.e_own, b.e_mate,
-                        b.qc, v, y)
+            ks.apply_kt(b.M, b.d_cell, b.active, b.kn, self.reg, b.e_cnt, b.e_j, b.kt_J, v, y)
 
 
 def _dot(batch, a, c, out_key="d"):

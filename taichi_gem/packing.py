@@ -164,11 +164,11 @@ def write_packing(path, packing: Packing, **meta) -> Path:
     allmeta = dict(packing.meta)
     allmeta.update({k: str(v) for k, v in meta.items()})
     with path.open("w") as fh:
-        fh.write(f"# cell {packing.cell[0]!r} {packing.cell[1]!r}\n")
+        fh.write(f"# cell {float(packing.cell[0])!r} {float(packing.cell[1])!r}\n")
         for k, v in allmeta.items():
             fh.write(f"# {k} {v}\n")
         fh.write("x,y,r\n")
-        for (x, y), r in zip(packing.x, packing.r):
+        for (x, y), r in zip(packing.x.tolist(), packing.r.tolist()):
             fh.write(f"{x!r},{y!r},{r!r}\n")
     return path
 

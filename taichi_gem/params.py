@@ -84,19 +84,24 @@ class SolverSettings:
     reg : float
         Diagonal regularisation of the iteration matrix, relative to kn (handles
         rattlers and free rotations; the residual itself is exact).
+    slip_factor : float
+        Tangential stiffness of sliding contacts in the iteration matrix, as a fraction
+        of kt (1 = the elastic predictor of the paper's GEM).
     """
 
     tol_eq: float = 1e-8
     pcg_rtol: float = 1e-3
-    tangent_rtol: float = 1e-10
+    tangent_rtol: float = 1e-8
     max_newton: int = 200
     max_krylov: int = 2000
     skin: float = 0.2
     max_step_fraction: float = 0.05
     reg: float = 1e-9
+    slip_factor: float = 1.0
 
     def __post_init__(self):
-        for name in ("tol_eq", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg"):
+        for name in ("tol_eq", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
+                     "slip_factor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"solver setting {name} must be a positive number, got {v!r}")

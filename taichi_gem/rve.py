@@ -9,6 +9,7 @@ state. A step that does not converge is reverted and split in halves, down to
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -122,6 +123,7 @@ def _advance(batch, dE, levels, k):
 def write_curve(path, result: RveResult) -> None:
     """CURVE.csv: header and one row per step (stress in MPa, tension-positive)."""
     ints = {"iterations", "contacts", "sliding", "broken"}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w") as fh:
         fh.write(",".join(COLUMNS) + "\n")
         for row in result.rows:
@@ -131,6 +133,7 @@ def write_curve(path, result: RveResult) -> None:
 
 def write_tangent(path, C) -> None:
     """TANGENT.csv: the 3x3 tangent (MPa), Voigt [11, 22, 12], one row per line."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w") as fh:
         for row in np.asarray(C):
             fh.write(",".join(repr(float(v)) for v in row) + "\n")

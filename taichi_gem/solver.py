@@ -4,9 +4,12 @@ The step map (paper 3.3, (III)(i)-(vi)): for a step strain dE from the committed
 find fluctuations du such that every disk satisfies (40). Each outer iteration
 (i) evaluates trial contact forces by the return mapping of the contact law,
 (ii) forms the out-of-balance force of every disk, (iii) stops the cells whose largest
-residual is below ``tol_eq`` times their mean contact force, and (iv) solves the
-symmetric iteration matrix K_S d = residual by batched PCG (inexact Newton) for the
-others. The consistent tangent C = dSigma/dE (Voigt, engineering shear) is obtained by
+residual is below ``tol_eq`` times their mean contact force, and (iv) takes a Newton
+step for the others: the exact Jacobian K_T d = residual by batched BiCGSTAB (inexact,
+block-Jacobi preconditioned), quadratic once the contact status settles. A cell whose
+BiCGSTAB fails, or whose residual grows tenfold after a step (the step is undone),
+continues with the symmetric spring matrix K_S by PCG: the paper's GEM iteration, slower
+(linear) but unconditionally stable. The consistent tangent C = dSigma/dE (Voigt, engineering shear) is obtained by
 static condensation with the exact Jacobian of the step map: three batched solves.
 """
 
@@ -25,6 +28,10 @@ from taichi_gem.krylov import StiffnessOperator, bicgstab, pcg
 VOIGT_UNITS = np.array(
     [[[1.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]], [[0.0, 0.5], [0.5, 0.0]]]
 )
+
+
+BACKTRACK = 10.0  # residual growth that makes an exact Newton step fall back to K_S
+STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell gives up
 
 
 class CellTooSmall(ValueError):
@@ -219,6 +226,16 @@ def residual_stats(batch, mask):
             b.nonfinite.to_numpy().astype(bool))
 
 
+def prepare_operators(batch, mask) -> None:
+    """Per-entry K_S and K_T coefficients and the block-Jacobi inverse (masked cells)."""
+    b = batch
+    st = b.settings
+    b.set_active(mask)
+    ks.operator_coefficients(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, st.reg,
+                             st.slip_factor, b.e_cnt, b.e_own, b.e_mate, b.status, b.N, b.T,
+                             b.nvec, b.dist, b.lvec, b.l0vec, b.ks_n, b.ks_k, b.kt_J, b.Minv)
+
+
 def compute_stress(batch, mask) -> None:
     """Sigma (34), fabric (42) and counts of the masked cells from the trial contacts."""
     b = batch
@@ -261,15 +278,40 @@ def equilibrate(batch, mask=None) -> StepReport:
     if stale.any():
         rebuild_neighbours(b, stale)
     act = mask.copy()
-    op = StiffnessOperator(b, "KS", st.reg)
+    op_s = StiffnessOperator(b, "KS", st.reg)
+    op_t = StiffnessOperator(b, "KT", st.reg)
+    exact = mask.copy()  # Newton with the exact Jacobian until it misbehaves
+    prev = np.full(C, np.inf)
+    history = []
     x = b.work["x"]
     for it in range(st.max_newton + 1):
         update_contacts(b, act)
         rmax, fscale, bad = residual_stats(b, act)
         ratio = rmax / np.where(fscale > 0, fscale, b.kn_np * b.rmean_np)
-        resid[act] = ratio[act]
         done = act & (rmax <= st.tol_eq * fscale + b.force_noise)
+        # an exact Newton step that made things much worse is undone: K_S from there on
+        worse = act & exact & ~done & (ratio > BACKTRACK * prev)
+        if worse.any():
+            b.set_active(worse)
+            kk.lincomb(b.d_cell, b.active, _ones(b), b.du_prev, _zeros(b), b.du_prev, b.du)
+            exact &= ~worse
+            update_contacts(b, worse)
+            rmax2, fscale2, bad2 = residual_stats(b, worse)
+            ratio[worse] = (rmax2 / np.where(fscale2 > 0, fscale2, b.kn_np * b.rmean_np))[worse]
+            bad[worse] = bad2[worse]
+        resid[act] = ratio[act]
+        prev[act] = ratio[act]
+        history.append(np.where(act, ratio, np.nan))
         conv |= done
+        if it >= 2 * STALL_WINDOW:
+            # no tenfold progress over the last window: the cell has no equilibrium nearby
+            h = np.array(history)
+            recent = np.nanmin(h[-STALL_WINDOW:], axis=0)
+            before = np.nanmin(h[:-STALL_WINDOW], axis=0)
+            stalled = act & ~done & (recent > 0.1 * before)
+            if stalled.any():
+                b.err_np[stalled] |= kn_.ERR_STALLED
+                act = act & ~stalled
         if np.any(act & bad):
             b.err_np[act & bad] |= kn_.ERR_NONFINITE
         act = act & ~done & ~bad
@@ -277,10 +319,17 @@ def equilibrate(batch, mask=None) -> StepReport:
             break
         iters[act] += 1
         b.set_active(act)
-        ks.block_jacobi(b.M, b.d_cell, b.active, b.kn, b.kt, st.reg, b.e_cnt, b.e_own,
-                        b.e_mate, b.status, b.N, b.nvec, b.dist, b.Minv)
-        kr = pcg(b, op, b.res, x, act, st.pcg_rtol, st.max_krylov)
-        kry[act] += kr.iterations[act]
+        prepare_operators(b, act)
+        ex = act & exact
+        if ex.any():
+            kr = bicgstab(b, op_t, b.res, x, ex, st.pcg_rtol, st.max_krylov)
+            kry[ex] += kr.iterations[ex]
+            exact &= ~(ex & ~kr.converged)
+        sym = act & ~exact
+        if sym.any():
+            kr = pcg(b, op_s, b.res, x, sym, st.pcg_rtol, st.max_krylov)
+            kry[sym] += kr.iterations[sym]
+        b.du_prev.copy_from(b.du)
         b.set_active(act)
         kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, x, b.du)
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
@@ -288,7 +337,7 @@ def equilibrate(batch, mask=None) -> StepReport:
         if stale.any():
             rebuild_neighbours(b, stale)
     failed = mask & ~conv
-    b.err_np[failed & ((b.err_np & kn_.ERR_NONFINITE) == 0)] |= kn_.ERR_NOT_CONVERGED
+    b.err_np[failed] |= kn_.ERR_NOT_CONVERGED
     b.err_np |= b.err.to_numpy() & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
     compute_stress(b, mask)
     return StepReport(conv[mask] if False else conv, iters, kry, resid, b.err_np.copy(),
@@ -299,7 +348,8 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     """Set the step strain dE ((C,2,2) or (2,2), tensor components) and equilibrate."""
     m = batch.mask(mask).astype(bool)
     set_step(batch, dE, m)
-    batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV)
+    batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV
+                         | kn_.ERR_STALLED)
     return equilibrate(batch, m)
 
 
@@ -321,9 +371,7 @@ def tangent(batch, mask=None) -> np.ndarray:
     x = b.work["x"]
     rhs = b.res  # scratch: residual is recomputed by the next update
     zero = b.work["t"]
-    b.set_active(mask)
-    ks.block_jacobi(b.M, b.d_cell, b.active, b.kn, b.kt, st.reg, b.e_cnt, b.e_own, b.e_mate,
-                    b.status, b.N, b.nvec, b.dist, b.Minv)
+    prepare_operators(b, mask)
     for a in range(3):
         b.dEdir.from_numpy(np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)).astype(b.npf))
         zero.fill(0)
@@ -372,6 +420,12 @@ def _symmetric_cells(b) -> np.ndarray:
     np.logical_or.at(bad, cell, bad_disk | (du > 0))
     step = np.abs(b.dE_np).reshape(b.C, -1).max(axis=1) > 0
     return ~bad & ~step
+
+
+def _ones(b):
+    a = b.cell_scal["a"]
+    a.from_numpy(np.ones(b.C, dtype=b.npf))
+    return a
 
 
 def _neg_ones(b):

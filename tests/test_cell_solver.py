@@ -64,7 +64,6 @@ def test_bonded_hexagonal_tangent_is_the_closed_form(ti_runtime, nx, ny, kn, kt)
 
 # ------------------------------------------------------------------ oracles
 def test_pcg_increment_equals_direct_solve(ti_runtime):
-    from taichi_gem import kernels_stiffness as ks
     from taichi_gem import solver
     from taichi_gem.krylov import StiffnessOperator, pcg
 
@@ -72,9 +71,7 @@ def test_pcg_increment_equals_direct_solve(ti_runtime):
     solver.set_step(b, 1e-4 * U11 + 2e-4 * U12, np.ones(1, bool))
     solver.update_contacts(b, np.ones(1, bool))
     st = b.settings
-    b.set_active(np.ones(1, np.int32))
-    ks.block_jacobi(b.M, b.d_cell, b.active, b.kn, b.kt, st.reg, b.e_cnt, b.e_own, b.e_mate,
-                    b.status, b.N, b.nvec, b.dist, b.Minv)
+    solver.prepare_operators(b, np.ones(1, bool))
     rhs = b.res.to_numpy().astype(np.float64)
     kr = pcg(b, StiffnessOperator(b, "KS", st.reg), b.res, b.work["x"], np.ones(1, bool),
              1e-13, 5000)
@@ -206,8 +203,8 @@ def test_sliding_contacts_carry_exactly_tan_phi_times_N(ti_runtime):
     mu = math.tan(math.radians(phi))
     b = equilibrated([jammed_hex(6, 6, seed=11)], ContactParams(phi_deg=phi))
     slid = 0
-    for k in range(6):
-        rep = b.solve(1e-3 * U12)
+    for k in range(6):  # well before the lattice's frictional limit
+        rep = b.solve(3e-4 * U12)
         assert rep.all_converged, f"shear step {k}: {rep}"
         con = b.contacts(0)
         s = con["status"] == 2

@@ -1,0 +1,97 @@
+"""The ``taichi-gem rve`` contract: file formats, the first row, the tangent file, and
+one-line errors for bad input (run in-process through taichi_gem.cli.main)."""
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from taichi_gem.cli import main
+from taichi_gem.packing import hexagonal_packing, write_packing
+from taichi_gem.rve import COLUMNS
+
+SHIPPED = None
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from taichi_gem.generate import default_packing_path
+
+    return str(default_packing_path())
+
+
+def read_curve(path):
+    lines = open(path).read().strip().splitlines()
+    assert lines[0] == ",".join(COLUMNS), f"header {lines[0]!r}"
+    return np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
+
+
+def test_rve_curve_and_tangent(ti_runtime, tmp_path, shipped):
+    out, tan = tmp_path / "c.csv", tmp_path / "t.csv"
+    rc = main(["rve", shipped, "--kn", "50", "--kt", "35", "--phi", "25", "--strain", "0,-1,0",
+               "--to", "0.002", "--steps", "4", "--out", str(out), "--tangent", str(tan)])
+    assert rc == 0
+    rows = read_curve(out)
+    assert rows.shape == (5, len(COLUMNS)), rows.shape
+    assert rows[0, 0] == 0.0 and np.all(rows[0, 1:4] == 0.0), "first row is the initial state"
+    assert rows[0, 4] == pytest.approx(-0.2, rel=2e-2) and rows[0, 5] == pytest.approx(-0.2, rel=2e-2), \
+        f"initial stress {rows[0, 4:7]} should be the packing's -0.2 MPa"
+    assert np.allclose(rows[:, 0], np.linspace(0, 0.002, 5)) and np.allclose(rows[:, 2], -rows[:, 0])
+    assert np.all(np.diff(rows[:, 5]) < 0), f"S22 must grow in compression: {rows[:, 5]}"
+    assert np.all(rows[:, 8] <= 1e-8 + 1e-9), "every row converged"
+    C = np.loadtxt(tan, delimiter=",")
+    assert C.shape == (3, 3)
+    # the first increment follows the initial tangent to first order
+    dS = rows[1, 4:7] - rows[0, 4:7]
+    pred = C @ np.array([0.0, -0.0005, 0.0])
+    assert np.abs(dS - pred).max() < 0.1 * np.abs(pred).max(), f"{dS} vs tangent prediction {pred}"
+
+
+def test_rve_bonded_hexagonal_matches_closed_form(ti_runtime, tmp_path):
+    pk = tmp_path / "hex.csv"
+    write_packing(pk, hexagonal_packing(4, 4, 0.5))
+    out, tan = tmp_path / "c.csv", tmp_path / "t.csv"
+    rc = main(["rve", str(pk), "--kn", "50", "--kt", "35", "--cn", "1", "--ct", "1",
+               "--strain", "1,0,0", "--to", "1e-6", "--steps", "1", "--out", str(out),
+               "--tangent", str(tan)])
+    assert rc == 0
+    C = np.loadtxt(tan, delimiter=",")
+    lam, mu = math.sqrt(3) / 4 * 15, math.sqrt(3) / 4 * 85
+    assert C[0, 0] == pytest.approx(lam + 2 * mu, rel=1e-8) and C[2, 2] == pytest.approx(mu, rel=1e-8)
+    assert read_curve(out)[1, 4] == pytest.approx((lam + 2 * mu) * 1e-6, rel=1e-5)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["missing.csv"], "no such packing file"),
+    (["{hex}", "--kn", "-5"], "kn"),
+    (["{hex}", "--phi", "95"], "friction angle"),
+    (["{hex}", "--strain", "1,0"], "E11,E22,E12"),
+    (["{hex}", "--steps", "0"], "steps"),
+    (["{bad}"], "overlap"),
+    (["{hex}", "--bogus", "1"], "unrecognized arguments"),
+])
+def test_bad_input_gets_one_line_error(ti_runtime, tmp_path, capsys, args, needle):
+    hexp = tmp_path / "hex.csv"
+    write_packing(hexp, hexagonal_packing(4, 4, 0.5))
+    bad = tmp_path / "bad.csv"
+    bad.write_text("# cell 4 4\nx,y,r\n1,1,0.5\n1.2,1,0.5\n")
+    argv = ["rve"] + [a.format(hex=hexp, bad=bad) for a in args]
+    if "--strain" not in args:
+        argv += ["--strain", "1,0,0"]
+    argv += ["--to", "0.001", "--out", str(tmp_path / "o.csv")]
+    try:
+        rc = main(argv)
+    except SystemExit as exc:
+        rc = exc.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, f"exit {rc}"
+    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+
+
+def test_console_script_runs_without_traceback(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "taichi_gem.cli", "rve", str(tmp_path / "nope.csv"),
+                        "--strain", "1,0,0", "--to", "1e-3", "--out", str(tmp_path / "o.csv")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "no such packing file" in r.stderr
