@@ -126,6 +126,11 @@ class CellBatch:
         self.H_build_np = self.H0_np.copy()
         self.err_np = np.zeros(self.C, dtype=np.int64)
         self.rebuilds = 0
+        self.resmax_np = np.zeros(self.C)  # last largest disk residual per cell (N)
+        self.fscale_np = np.zeros(self.C)  # last mean contact force per cell (N)
+        self.rnorm_np = np.zeros(self.C)  # last 2-norm of the disk residuals (N)
+        self.merit_np = np.zeros(self.C)  # rnorm / mean contact force (line search)
+        self.last_history = []
         self.step_index = 0
         self.cracks: list[np.ndarray] = []
         self._old = None
@@ -171,6 +176,7 @@ class CellBatch:
         self.rmax = _sca(C, f)
         self.fscale = _sca(C, f)
         self.nonfinite = _sca(C, ti.i32)
+        self.rnorm = _sca(C, f)
         self.drift = _sca(C, f)
         self.sigma = _mat(C, 2, 2, f)
         self.dsigma = _mat(C, 2, 2, f)

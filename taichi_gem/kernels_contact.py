@@ -126,11 +126,14 @@ def cell_residual_stats(
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), status: ti.types.ndarray(),
     N: ti.types.ndarray(), T: ti.types.ndarray(), res: ti.types.ndarray(),
     rmax: ti.types.ndarray(), fscale: ti.types.ndarray(), nonfinite: ti.types.ndarray(),
+    rnorm: ti.types.ndarray(),
 ):
-    """Per cell: largest disk residual |(F1, F2, M/r)| (N) and mean |f| over active contacts."""
+    """Per cell: largest disk residual |(F1, F2, M/r)| (N), its 2-norm over the disks (N)
+    and mean |f| over active contacts (N)."""
     for c in range(d0.shape[0]):
         if active[c] != 0:
             big = 0.0
+            sq = 0.0
             fsum = 0.0
             m = 0
             bad = 0
@@ -139,12 +142,14 @@ def cell_residual_stats(
                 if ti.math.isnan(rn) or ti.math.isinf(rn):
                     bad = 1
                 big = ti.max(big, rn)
+                sq += rn * rn
                 for q in range(e_cnt[i]):
                     e = i * M + q
                     if e_own[e] != 0 and status[e] != OPEN:
                         fsum += ti.sqrt(N[e] * N[e] + T[e] * T[e])
                         m += 1
             rmax[c] = big
+            rnorm[c] = ti.sqrt(sq)
             fscale[c] = fsum / m if m > 0 else 0.0
             nonfinite[c] = bad
 

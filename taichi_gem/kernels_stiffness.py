@@ -152,15 +152,21 @@ def cell_stress_linear(
 
 
 @ti.func
-def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu):
-    """3x3 owner-frame block J with (df_j, dT) = J (dl, dW); see exact_response."""
+def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu, slip_reg):
+    """3x3 owner-frame block J with (df_j, dT) = J (dl, dW); see exact_response.
+
+    A sliding contact gets an extra tangential spring slip_reg * kt: a disk whose
+    contacts all slide has no rotational stiffness in the exact Jacobian (its rate
+    problem is indeterminate), which makes the Newton matrix singular.
+    """
     t = ti.Vector([-n[1], n[0]])
     J = ti.Matrix.zero(float, 3, 3)
     if st != OPEN:
         ddl = ti.Vector([0.0, 0.0])  # d(dT)/d(dl)
         ddw = 0.0  # d(dT)/d(dW)
         if st == SLIP:
-            ddl = -(mu if Tc > 0.0 else -mu) * kn * n
+            ddl = -(mu if Tc > 0.0 else -mu) * kn * n - slip_reg * kt * t
+            ddw = slip_reg * kt
         else:
             ddl = -kt * (1.0 - n.dot(l - l0) / d) * t
             ddw = kt
@@ -180,7 +186,7 @@ def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu):
 def operator_coefficients(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), kt: ti.types.ndarray(), mu: ti.types.ndarray(),
-    reg: float, slip_factor: float,
+    reg: float, slip_factor: float, slip_reg: float,
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
     status: ti.types.ndarray(), N: ti.types.ndarray(), T: ti.types.ndarray(),
     nvec: ti.types.ndarray(), dist: ti.types.ndarray(), lvec: ti.types.ndarray(),
@@ -209,7 +215,7 @@ def operator_coefficients(
                 ks_n[e] = n
                 ks_k[e] = ti.Vector([kne, kte])
                 J = exact_block(st, N[o], T[o], dist[o], nvec[o], lvec[o], l0vec[o],
-                                kn[c], kt[c], mu[c])
+                                kn[c], kt[c], mu[c], slip_reg)
                 if sg < 0.0:
                     S = ti.Matrix([[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
                     J = S @ J @ S

@@ -75,7 +75,8 @@ class SolverSettings:
         Outer (projection / residual) iterations per step before a cell is declared
         not converged.
     max_krylov : int
-        Krylov iterations per inner solve.
+        Krylov iterations per Newton direction (a direction that needs more is abandoned
+        for a K_S step); the tangent's condensation solves get five times as many.
     skin : float
         Neighbour-list skin as a fraction of the mean radius.
     max_step_fraction : float
@@ -85,26 +86,39 @@ class SolverSettings:
         Diagonal regularisation of the iteration matrix, relative to kn (handles
         rattlers and free rotations; the residual itself is exact).
     slip_factor : float
-        Tangential stiffness of sliding contacts in the iteration matrix, as a fraction
-        of kt (1 = the elastic predictor of the paper's GEM).
+        Tangential stiffness of sliding contacts in the symmetric fallback matrix K_S,
+        as a fraction of kt (1 = the elastic predictor of the paper's GEM).
+    newton_slip_reg : float
+        Tangential spring added to sliding contacts in the Newton matrix, fraction of kt
+        (keeps disks whose contacts all slide from making K_T singular).
+    tangent_slip_reg : float
+        The same, in the three condensation solves of the tangent (small: C stays the
+        derivative of the step map to about this relative size on sliding contacts).
+    line_search : int
+        Halvings tried when a Newton step does not lower a cell's residual.
     """
 
     tol_eq: float = 1e-8
     pcg_rtol: float = 1e-3
     tangent_rtol: float = 1e-8
     max_newton: int = 200
-    max_krylov: int = 2000
+    max_krylov: int = 400
     skin: float = 0.2
     max_step_fraction: float = 0.05
     reg: float = 1e-9
     slip_factor: float = 1.0
+    newton_slip_reg: float = 0.01
+    tangent_slip_reg: float = 1e-6
+    line_search: int = 4
 
     def __post_init__(self):
         for name in ("tol_eq", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
-                     "slip_factor"):
+                     "slip_factor", "newton_slip_reg", "tangent_slip_reg"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"solver setting {name} must be a positive number, got {v!r}")
+        if not (isinstance(self.line_search, int) and self.line_search >= 0):
+            raise ValueError(f"solver setting line_search must be an integer >= 0, got {self.line_search!r}")
         for name in ("max_newton", "max_krylov"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):

@@ -30,7 +30,6 @@ VOIGT_UNITS = np.array(
 )
 
 
-BACKTRACK = 10.0  # residual growth that makes an exact Newton step fall back to K_S
 STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell gives up
 
 
@@ -221,19 +220,41 @@ def residual_stats(batch, mask):
     b = batch
     b.set_active(mask)
     kc.cell_residual_stats(b.M, b.d0, b.nd, b.active, b.e_cnt, b.e_own, b.status, b.N, b.T,
-                           b.res, b.rmax, b.fscale, b.nonfinite)
+                           b.res, b.rmax, b.fscale, b.nonfinite, b.rnorm)
+    b.rnorm_np = b.rnorm.to_numpy().astype(np.float64)
     return (b.rmax.to_numpy().astype(np.float64), b.fscale.to_numpy().astype(np.float64),
             b.nonfinite.to_numpy().astype(bool))
 
 
-def prepare_operators(batch, mask) -> None:
-    """Per-entry K_S and K_T coefficients and the block-Jacobi inverse (masked cells)."""
+def prepare_operators(batch, mask, slip_reg=None) -> None:
+    """Per-entry K_S and K_T coefficients and the block-Jacobi inverse (masked cells).
+
+    ``slip_reg`` (fraction of kt) is the tangential spring given to sliding contacts in
+    K_T; default the Newton value ``settings.newton_slip_reg``.
+    """
     b = batch
     st = b.settings
+    slip_reg = st.newton_slip_reg if slip_reg is None else slip_reg
     b.set_active(mask)
     ks.operator_coefficients(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, st.reg,
-                             st.slip_factor, b.e_cnt, b.e_own, b.e_mate, b.status, b.N, b.T,
+                             st.slip_factor, float(slip_reg), b.e_cnt, b.e_own, b.e_mate, b.status, b.N, b.T,
                              b.nvec, b.dist, b.lvec, b.l0vec, b.ks_n, b.ks_k, b.kt_J, b.Minv)
+
+
+def _ratios(b, mask):
+    """Largest disk residual over the mean contact force, per cell; keeps the parts."""
+    rmax, fscale, bad = residual_stats(b, mask)
+    b.resmax_np[mask] = rmax[mask]
+    b.fscale_np[mask] = fscale[mask]
+    scale = np.where(fscale > 0, fscale, b.kn_np * b.rmean_np)
+    b.merit_np[mask] = (b.rnorm_np / scale)[mask]
+    return rmax / scale, bad
+
+
+def _scal(b, value, key="a"):
+    a = b.cell_scal[key]
+    a.fill(value)
+    return a
 
 
 def compute_stress(batch, mask) -> None:
@@ -280,62 +301,77 @@ def equilibrate(batch, mask=None) -> StepReport:
     act = mask.copy()
     op_s = StiffnessOperator(b, "KS", st.reg)
     op_t = StiffnessOperator(b, "KT", st.reg)
-    exact = mask.copy()  # Newton with the exact Jacobian until it misbehaves
-    prev = np.full(C, np.inf)
+    use_ks = np.zeros(C, dtype=bool)  # this iteration's step by K_S (after a failure)
     history = []
+    b.last_history = []  # (residual ratio, K_S-step flag, active) per iteration
     x = b.work["x"]
+    update_contacts(b, act)
+    ratio, bad = _ratios(b, act)
     for it in range(st.max_newton + 1):
-        update_contacts(b, act)
-        rmax, fscale, bad = residual_stats(b, act)
-        ratio = rmax / np.where(fscale > 0, fscale, b.kn_np * b.rmean_np)
-        done = act & (rmax <= st.tol_eq * fscale + b.force_noise)
-        # an exact Newton step that made things much worse is undone: K_S from there on
-        worse = act & exact & ~done & (ratio > BACKTRACK * prev)
-        if worse.any():
-            b.set_active(worse)
-            kk.lincomb(b.d_cell, b.active, _ones(b), b.du_prev, _zeros(b), b.du_prev, b.du)
-            exact &= ~worse
-            update_contacts(b, worse)
-            rmax2, fscale2, bad2 = residual_stats(b, worse)
-            ratio[worse] = (rmax2 / np.where(fscale2 > 0, fscale2, b.kn_np * b.rmean_np))[worse]
-            bad[worse] = bad2[worse]
+        done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + b.force_noise)
         resid[act] = ratio[act]
-        prev[act] = ratio[act]
         history.append(np.where(act, ratio, np.nan))
+        b.last_history.append((ratio.copy(), use_ks.copy(), act.copy()))
         conv |= done
-        if it >= 2 * STALL_WINDOW:
-            # no tenfold progress over the last window: the cell has no equilibrium nearby
-            h = np.array(history)
-            recent = np.nanmin(h[-STALL_WINDOW:], axis=0)
-            before = np.nanmin(h[:-STALL_WINDOW], axis=0)
-            stalled = act & ~done & (recent > 0.1 * before)
-            if stalled.any():
-                b.err_np[stalled] |= kn_.ERR_STALLED
-                act = act & ~stalled
         if np.any(act & bad):
             b.err_np[act & bad] |= kn_.ERR_NONFINITE
         act = act & ~done & ~bad
+        if it >= 2 * STALL_WINDOW:
+            # no tenfold progress over the last window: no equilibrium nearby
+            h = np.array(history)
+            stalled = act & (np.nanmin(h[-STALL_WINDOW:], axis=0)
+                             > 0.1 * np.nanmin(h[:-STALL_WINDOW], axis=0))
+            if stalled.any():
+                b.err_np[stalled] |= kn_.ERR_STALLED
+                act = act & ~stalled
         if not act.any() or it == st.max_newton:
             break
         iters[act] += 1
-        b.set_active(act)
+        # Newton direction: exact Jacobian by BiCGSTAB; K_S by PCG where that failed
         prepare_operators(b, act)
-        ex = act & exact
+        ex = act & ~use_ks
         if ex.any():
             kr = bicgstab(b, op_t, b.res, x, ex, st.pcg_rtol, st.max_krylov)
             kry[ex] += kr.iterations[ex]
-            exact &= ~(ex & ~kr.converged)
-        sym = act & ~exact
+            use_ks |= ex & ~kr.converged
+        sym = act & use_ks
         if sym.any():
             kr = pcg(b, op_s, b.res, x, sym, st.pcg_rtol, st.max_krylov)
             kry[sym] += kr.iterations[sym]
+        # backtracking line search on the largest disk residual
         b.du_prev.copy_from(b.du)
         b.set_active(act)
         kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, x, b.du)
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
+        merit = b.merit_np.copy()
+        update_contacts(b, act)
+        new, bad_new = _ratios(b, act)
+        trying = act & ~bad_new & (b.merit_np > merit)
+        alpha = 1.0
+        for _ in range(st.line_search):
+            if not trying.any():
+                break
+            alpha *= 0.5
+            b.set_active(trying)
+            # du = du_prev + alpha * step  (step = du - du_prev of the full try)
+            kk.lincomb(b.d_cell, b.active, _scal(b, 0.5), b.du, _scal(b, 0.5, "b"),
+                       b.du_prev, b.du)
+            update_contacts(b, trying)
+            r2, bad2 = _ratios(b, trying)
+            new[trying] = r2[trying]
+            bad_new[trying] = bad2[trying]
+            trying = trying & ~bad2 & (b.merit_np > merit)
+        # a Newton direction that did not lower the merit: one K_S step next; a K_S step
+        # that did not either: back to the Newton direction
+        use_ks = act & (b.merit_np > merit) & ~use_ks
+        ratio[act] = new[act]
+        bad[act] = bad_new[act]
         stale = lists_stale(b, act)
         if stale.any():
             rebuild_neighbours(b, stale)
+            update_contacts(b, stale)
+            r3, b3 = _ratios(b, stale)
+            ratio[stale], bad[stale] = r3[stale], b3[stale]
     failed = mask & ~conv
     b.err_np[failed] |= kn_.ERR_NOT_CONVERGED
     b.err_np |= b.err.to_numpy() & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
@@ -371,7 +407,7 @@ def tangent(batch, mask=None) -> np.ndarray:
     x = b.work["x"]
     rhs = b.res  # scratch: residual is recomputed by the next update
     zero = b.work["t"]
-    prepare_operators(b, mask)
+    prepare_operators(b, mask, st.tangent_slip_reg)
     for a in range(3):
         b.dEdir.from_numpy(np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)).astype(b.npf))
         zero.fill(0)
@@ -384,11 +420,11 @@ def tangent(batch, mask=None) -> np.ndarray:
         kk.lincomb(b.d_cell, b.active, _neg_ones(b), rhs, _zeros(b), rhs, rhs)  # rhs = -gather
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
-            ok |= pcg(b, op, rhs, x, sym, st.tangent_rtol, st.max_krylov).converged
+            ok |= pcg(b, op, rhs, x, sym, st.tangent_rtol, 5 * st.max_krylov).converged
         # non-symmetric cells, and symmetric ones whose K_T is indefinite (PCG failed)
         rest = mask & ~ok
         if rest.any():
-            ok |= bicgstab(b, op, rhs, x, rest, st.tangent_rtol, st.max_krylov).converged
+            ok |= bicgstab(b, op, rhs, x, rest, st.tangent_rtol, 5 * st.max_krylov).converged
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x)

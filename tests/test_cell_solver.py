@@ -293,3 +293,34 @@ def test_bad_inputs_are_refused(ti_runtime):
     b = batch_of([jammed_hex(4, 4)])
     with pytest.raises(ValueError, match="symmetric"):
         b.solve(np.array([[0.0, 1e-3], [0.0, 0.0]]))
+
+
+def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runtime):
+    from taichi_gem import solver
+    from taichi_gem.krylov import StiffnessOperator
+
+    b = equilibrated([jammed_hex(6, 6, seed=11)], ContactParams(phi_deg=5.0))
+    for _ in range(2):
+        assert b.solve(1e-3 * U12).all_converged
+        b.commit()
+    rep = b.solve(1e-3 * U12)
+    assert rep.all_converged
+    con = b.contacts(0)
+    assert (con["status"] == 2).sum() >= 5, "need sliding contacts"
+    m = np.ones(1, bool)
+    du0 = b.du.to_numpy().astype(np.float64)
+    v = 1e-9 * np.random.default_rng(0).standard_normal(du0.shape)
+
+    def residual(du):
+        b.du.from_numpy(du)
+        solver.update_contacts(b, m)
+        return b.res.to_numpy().astype(np.float64)
+
+    fd = (residual(du0 + v) - residual(du0 - v)) / 2.0
+    residual(du0)
+    solver.prepare_operators(b, m, slip_reg=0.0)
+    b.work["p"].from_numpy(v)
+    b.set_active(m.astype(np.int32))
+    StiffnessOperator(b, "KT", 0.0).apply(b.work["p"], b.work["q"])
+    err = np.abs(b.work["q"].to_numpy() + fd).max() / np.abs(fd).max()
+    assert err < 1e-6, f"K_T v vs -dr: rel err {err:.2e}"
