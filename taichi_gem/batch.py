@@ -358,6 +358,51 @@ class CellBatch:
                                 j - self.d0_np[cell], b1[i, q] - 1, pt])
         self.cracks.append(rows)
 
+    # ------------------------------------------------------------------ checkpoints
+    _STATE_ARRAYS = ("s", "theta", "du", "T0", "bond0", "cnf", "ctf", "dref", "e_cnt", "e_j",
+                     "e_k", "e_own", "e_mate", "s_build")
+
+    def state_dict(self) -> dict:
+        """The full committed state (and the trial warm start) as numpy arrays.
+
+        Contains every disk's position and rotation, every contact's history (tangential
+        force, bond state and strengths), the neighbour lists, the cell matrices and the
+        crack log; ``load_state`` restores it bitwise, so a resumed run continues exactly.
+        Take it after ``commit`` (the trial step strain is not saved).
+        """
+        out = {k: getattr(self, k).to_numpy() for k in self._STATE_ARRAYS}
+        out.update(M=np.array(self.M), H0=self.H0_np.copy(), H_build=self.H_build_np.copy(),
+                   step_index=np.array(self.step_index), rebuilds=np.array(self.rebuilds),
+                   n=np.array(self.n), C=np.array(self.C),
+                   cracks=(np.concatenate(self.cracks) if self.cracks else np.zeros((0, 7))))
+        return out
+
+    def load_state(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` taken from a batch built from the same packings."""
+        from taichi_gem import solver
+
+        if int(state["n"]) != self.n or int(state["C"]) != self.C:
+            raise ValueError(f"checkpoint holds {int(state['C'])} cells / {int(state['n'])} disks, "
+                             f"this batch {self.C} / {self.n}")
+        if int(state["M"]) != self.M:
+            self._alloc_entries(int(state["M"]))
+            self._old = None
+        for k in self._STATE_ARRAYS:
+            getattr(self, k).from_numpy(np.asarray(state[k]))
+        self.H0_np = np.asarray(state["H0"], dtype=np.float64).copy()
+        self.H_build_np = np.asarray(state["H_build"], dtype=np.float64).copy()
+        self.dE_np[:] = 0.0
+        self.H0.from_numpy(self.H0_np.astype(self.npf))
+        self.dE.from_numpy(self.dE_np.astype(self.npf))
+        self.step_index = int(state["step_index"])
+        self.rebuilds = int(state["rebuilds"])
+        cr = np.asarray(state["cracks"])
+        self.cracks = [cr] if len(cr) else []
+        self.err_np[:] = 0
+        all_cells = np.ones(self.C, dtype=bool)
+        solver.update_contacts(self, all_cells)
+        solver.compute_stress(self, all_cells)
+
     # ------------------------------------------------------------------ results
     def stress(self) -> np.ndarray:
         """(C, 2, 2) homogenized stress (34) of the trial state, MPa, tension-positive."""

@@ -97,7 +97,8 @@ def run_rve(
     dxi = xi_end / steps
     for k in range(1, steps + 1):
         its, res = _advance(batch, D * dxi, max_bisections, k)
-        rows.append(_row(batch, k * dxi, k * dxi * D, its, res))
+        xi = xi_end * k / steps
+        rows.append(_row(batch, xi, xi * D, its, res))
         if progress is not None:
             progress(k)
     return RveResult(np.array(rows, dtype=np.float64), tangent, batch)

@@ -324,3 +324,28 @@ def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runt
     StiffnessOperator(b, "KT", 0.0).apply(b.work["p"], b.work["q"])
     err = np.abs(b.work["q"].to_numpy() + fd).max() / np.abs(fd).max()
     assert err < 1e-6, f"K_T v vs -dr: rel err {err:.2e}"
+
+
+def test_checkpoint_restores_a_run_bitwise(ti_runtime):
+    p = jammed_hex(6, 6, seed=16)
+    prm = ContactParams(phi_deg=10.0, cn=0.3, ct=0.3)
+    path = [-4e-4 * U22 + 6e-4 * U12] * 4
+    ref = batch_of([p], prm)
+    ref.bond_initial_contacts()
+    for dE in path:
+        assert ref.solve(dE).all_converged
+        ref.commit()
+    b1 = batch_of([p], prm)
+    b1.bond_initial_contacts()
+    for dE in path[:2]:
+        b1.solve(dE)
+        b1.commit()
+    state = {k: np.array(v, copy=True) for k, v in b1.state_dict().items()}
+    b2 = batch_of([p], prm)  # a fresh process would rebuild the batch like this
+    b2.load_state(state)
+    for dE in path[2:]:
+        assert b2.solve(dE).all_converged
+        b2.commit()
+    assert np.array_equal(ref.stress(), b2.stress()), "resumed stress differs"
+    assert np.array_equal(ref.s.to_numpy(), b2.s.to_numpy()), "resumed positions differ"
+    assert np.array_equal(ref.T0.to_numpy(), b2.T0.to_numpy()), "resumed contact history differs"
