@@ -177,6 +177,7 @@ class CellBatch:
         self.fscale = _sca(C, f)
         self.nonfinite = _sca(C, ti.i32)
         self.rnorm = _sca(C, f)
+        self.slip_reg = _sca(C, f)
         self.drift = _sca(C, f)
         self.sigma = _mat(C, 2, 2, f)
         self.dsigma = _mat(C, 2, 2, f)
@@ -238,10 +239,10 @@ class CellBatch:
     def _check_overlaps(self, limit: float = 0.1):
         """Refuse packings whose overlaps exceed ``limit`` times the smaller radius."""
         M = self.M
-        dist = self.dist.to_numpy().reshape(self.n, M)
+        dist = self.entries(self.dist)
         cnt = self.e_cnt.to_numpy()
-        own = self.e_own.to_numpy().reshape(self.n, M)
-        j = self.e_j.to_numpy().reshape(self.n, M)
+        own = self.entries(self.e_own)
+        j = self.entries(self.e_j)
         valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
         ri = np.broadcast_to(self.r_np[:, None], (self.n, M))
         rj = self.r_np[np.where(valid, j, 0)]
@@ -338,20 +339,20 @@ class CellBatch:
     def _record_cracks(self, mask):
         """Append (step, cell, i, j, mode, x, y) rows for bonds broken in this trial."""
         M = self.M
-        b0 = self.bond0.to_numpy().reshape(self.n, M)
-        b1 = self.bond.to_numpy().reshape(self.n, M)
+        b0 = self.entries(self.bond0)
+        b1 = self.entries(self.bond)
         cnt = self.e_cnt.to_numpy()
-        own = self.e_own.to_numpy().reshape(self.n, M)
+        own = self.entries(self.e_own)
         valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
         valid &= np.repeat(mask, self.nd_np)[:, None]
         new = valid & (b0 == 1) & (b1 >= 2)
         if not new.any():
             return
         i, q = np.nonzero(new)
-        j = self.e_j.to_numpy().reshape(self.n, M)[i, q]
+        j = self.entries(self.e_j)[i, q]
         cell = np.searchsorted(self.d0_np, i, side="right") - 1
         x = self.positions()
-        l = self.lvec.to_numpy().reshape(self.n, M, 2)[i, q]
+        l = self.entries(self.lvec)[i, q]
         r = self.r_np
         pt = x[i] + l * (r[i] / (r[i] + r[j]))[:, None]
         rows = np.column_stack([np.full(len(i), self.step_index + 1), cell, i - self.d0_np[cell],
@@ -436,14 +437,15 @@ class CellBatch:
         M = self.M
         sl = self.cell_slice(c)
         cnt = self.e_cnt.to_numpy()[sl]
-        E = slice(sl.start * M, sl.stop * M)
-        own = self.e_own.to_numpy()[E].reshape(-1, M)
-        status = self.status.to_numpy()[E].reshape(-1, M)
+        own = self.entries(self.e_own)[sl]
+        status = self.entries(self.status)[sl]
         valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
         act = valid & (status != 0)
         ii, qq = np.nonzero(act)
-        flat = ii * M + qq
-        get = lambda a: a.to_numpy()[E].reshape((-1,) + a.to_numpy().shape[1:])[flat]
+
+        def get(a):
+            return self.entries(a)[sl][ii, qq]
+
         return {
             "i": ii, "j": get(self.e_j) - sl.start, "k": get(self.e_k),
             "N": get(self.N).astype(np.float64), "T": get(self.T).astype(np.float64),
@@ -452,6 +454,12 @@ class CellBatch:
         }
 
     # ------------------------------------------------------------------ helpers
+    def entries(self, arr) -> np.ndarray:
+        """An entry array as numpy (n, M, ...): row i holds disk i's slots (slot-major
+        storage e = q*n + i underneath)."""
+        a = arr.to_numpy()
+        return a.reshape((self.M, self.n) + a.shape[1:]).swapaxes(0, 1)
+
     def mask(self, cells=None) -> np.ndarray:
         """(C,) int32 mask from None (all), a boolean array or a list of cell indices."""
         if cells is None:

@@ -24,6 +24,7 @@ reported quantities.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -637,6 +638,8 @@ class _Batch:
         self.cf = arr(fp, (nc, gk.NCF), cf.astype(npf))
         self.ci = arr(ti.i32, (nc, gk.NCI), ci)
         self.prm = arr(fp, gk.NPRM, prm.astype(npf))
+        self.next_cell = arr(ti.i32, 1, np.zeros(1, np.int32))
+        self.n_workers = min(nc, os.cpu_count() or 1)
 
     def _args(self):
         return (self.s, self.v, self.f, self.s0, self.r, self.w, self.fsum, self.z, self.nnb,
@@ -652,12 +655,18 @@ class _Batch:
         if bits:
             raise _Overflow(bits)
 
-    def run(self, bar=None, steps_per_launch=None):
-        """Iterate until no cell is active; raise _Overflow if a capacity was exceeded."""
+    def run(self, bar=None, steps_per_launch=None) -> bool:
+        """Iterate until some active cell stops (or none is active), so that the host can
+        restart it while the others go on; raise _Overflow if a capacity was exceeded.
+
+        Returns whether any cell is still active.
+        """
         ci = self.ci.to_numpy()
-        while np.any(ci[:, gk.CI_STATE] == gk.ACTIVE):
+        active0 = ci[:, gk.CI_STATE] == gk.ACTIVE
+        while np.all(ci[active0, gk.CI_STATE] == gk.ACTIVE) and active0.any():
             if self.mode == "cells":
-                gk.fire_steps_cells(steps_per_launch or 100, *self._args(), self.prm)
+                gk.fire_steps_cells(steps_per_launch or 100, self.n_workers, self.next_cell,
+                                    *self._args(), self.prm)
             else:
                 for _ in range(steps_per_launch or 20):
                     gk.fire_step_flat(*self._args(), self.prm)
@@ -680,6 +689,7 @@ class _Batch:
                     bar.set_postfix_str(
                         f"cells {ndone}/{len(ci)}  stress err {cf[active, gk.CF_ERRP].max():.1e}  "
                         f"unbalanced {cf[active, gk.CF_RATIO].max():.1e}", refresh=False)
+        return bool(np.any(ci[:, gk.CI_STATE] == gk.ACTIVE))
 
     def restart(self, starts: dict, settings: FireSettings):
         """Restart cells from new states {cell: (x (n, 2) mm, L (2,) mm)}: FIRE from rest,
@@ -728,17 +738,19 @@ class _Batch:
         """(ncell, NCF) float64 copy of the per-cell floats (sums, lengths, errors)."""
         return self.cf.to_numpy().astype(np.float64)
 
-    def results(self):
-        """Per cell: wrapped centres (n, 2) mm, lengths (2,) mm, state, iterations."""
+    def states(self) -> np.ndarray:
+        """(ncell, 2) int array: state (gk.ACTIVE, ...) and FIRE iterations of every cell."""
+        return self.ci.to_numpy()[:, [gk.CI_STATE, gk.CI_ITER]]
+
+    def results(self, cells=None):
+        """{cell: (wrapped centres (n, 2) mm, lengths (2,) mm)} for ``cells`` (default all)."""
         s = self.s.to_numpy().astype(np.float64)
         cf = self.cf.to_numpy().astype(np.float64)
-        ci = self.ci.to_numpy()
-        out = []
-        for c in range(len(self.cells)):
+        out = {}
+        for c in range(len(self.cells)) if cells is None else cells:
             L = cf[c, [gk.CF_L1, gk.CF_L2]]
             sc = s[self.lo[c]:self.lo[c + 1]]
-            x = np.mod(sc - np.floor(sc), 1.0) * L
-            out.append((x, L, int(ci[c, gk.CI_STATE]), int(ci[c, gk.CI_ITER])))
+            out[c] = (np.mod(sc - np.floor(sc), 1.0) * L, L)
         return out
 
 
@@ -853,15 +865,18 @@ def _drive(batch: "_Batch", cells, crit: _Criteria, settings: FireSettings, bar)
     screen_f = max(crit.tol_force, settings.screen)
     batch.set_tolerances({c: (screen_p, screen_f) for c in range(n)})
     batch.prime()
-    batch.run(bar)
+    running = batch.run(bar)
     while True:
         restart, tols = {}, {}
-        results = batch.results()
-        sums = batch.cell_floats()
-        for c, cell in enumerate(cells):
-            if phase[c] in ("done", "failed"):
-                continue
-            x, L, state, it = results[c]
+        states = batch.states()
+        stopped = [c for c in range(n)
+                   if phase[c] not in ("done", "failed") and states[c, 0] != gk.ACTIVE]
+        results = batch.results(stopped) if stopped else {}
+        sums = batch.cell_floats() if stopped else None
+        for c in stopped:
+            cell = cells[c]
+            x, L = results[c]
+            state, it = int(states[c, 0]), int(states[c, 1])
             if state != gk.CONVERGED:
                 phase[c] = "failed"
                 why[c] = f"FIRE did not reach the stopping test within {it} iterations"
@@ -915,19 +930,19 @@ def _drive(batch: "_Batch", cells, crit: _Criteria, settings: FireSettings, bar)
             attempts[c] += 1
             phase[c] = "screen"
             tols[c] = (screen_p, screen_f)
-        if not restart and not tols:
+        if not restart and not tols and not running:
             break
         batch.restart(restart, settings)
         batch.set_tolerances(tols, activate=True)
         if restart:
             batch.prime()
-        batch.run(bar)
+        running = batch.run(bar)
     failed = [c for c in range(n) if phase[c] != "done"]
     if failed:
         c = failed[0]
         raise ConvergenceError(
             f"{len(failed)} of {n} packing(s) not done: cell {c} ({len(cells[c].r)} disks, "
-            f"seed {cells[c].seed}) after {results[c][3]} FIRE iterations: {why[c]}; "
+            f"seed {cells[c].seed}) after {batch.states()[c, 1]} FIRE iterations: {why[c]}; "
             "raise max_iter / max_attempts or loosen the tolerances"
         )
     return done

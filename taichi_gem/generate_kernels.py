@@ -57,8 +57,8 @@ import taichi as ti
 #: disks per reduction chunk
 CHUNK = 64
 
-#: loop slots per cell in fire_steps_cells (see there)
-CELL_STRIDE = 512
+#: loop slots per worker in fire_steps_cells (see there)
+CELL_STRIDE = 1024
 
 #: annotation of every array argument (kernels are compiled once per dtype/ndim, not per size)
 _A = ti.types.ndarray()
@@ -564,23 +564,27 @@ def fire_step_flat(
 
 @ti.kernel
 def fire_steps_cells(
-    n_steps: ti.i32,
+    n_steps: ti.i32, n_workers: ti.i32, next_cell: _A,
     s: _A, v: _A, f: _A, s0: _A, r: _A, w: _A, fsum: _A, z: _A, nnb: _A, cell_of: _A,
     nbr: _A, bins: _A, bin_n: _A, chunks: _A, csum: _A, cf: _A, ci: _A, prm: _A,
 ):
     """Up to ``n_steps`` FIRE iterations of every active cell, one thread per cell (CPU layout).
 
     The same stage functions as :func:`fire_step_flat`, each looping serially over the
-    cell's disks, so both layouts give identical results.
+    cell's disks, so both layouts give identical results. ``n_workers`` workers (about the
+    number of CPU threads) take cells from the shared counter ``next_cell`` (1,) i32 in
+    turn; which worker runs a cell does not change its result.
     """
-    # Taichi's CPU backend gives each task at least 512 loop items, so a loop over a few
-    # dozen cells would run on one thread: loop over CELL_STRIDE slots per cell instead,
-    # one working slot each (a per-kernel block_dim_adaptive=False would change a global
-    # config flag for every kernel compiled afterwards).
-    for slot in range(cf.shape[0] * CELL_STRIDE):
+    next_cell[0] = 0
+    # Taichi's CPU backend hands out a range-for in tasks of 512 to 1024 items: CELL_STRIDE
+    # (1024) slots per worker put each worker in its own task, i.e. on its own thread.
+    for slot in range(n_workers * CELL_STRIDE):
         if slot % CELL_STRIDE == 0:
-            fire_cell_steps(slot // CELL_STRIDE, n_steps, s, v, f, s0, r, w, fsum, z, nnb,
-                            cell_of, nbr, bins, bin_n, chunks, csum, cf, ci, prm)
+            c = ti.atomic_add(next_cell[0], 1)
+            while c < cf.shape[0]:
+                fire_cell_steps(c, n_steps, s, v, f, s0, r, w, fsum, z, nnb, cell_of, nbr,
+                                bins, bin_n, chunks, csum, cf, ci, prm)
+                c = ti.atomic_add(next_cell[0], 1)
 
 
 @ti.func

@@ -2,7 +2,8 @@
 
 All kernels take the batch's flat ndarrays (see :class:`taichi_gem.batch.CellBatch` for
 shapes and units) and loop over disks; a disk visits its neighbour entries
-``e = i*M + q`` (q < e_cnt[i]) in order. Contact data live at the *owner* entry
+``e = q*n + i`` (q < e_cnt[i], n disks: slot-major, so a pass over the disks streams only
+the slots in use and neighbouring GPU threads read neighbouring addresses) in order. Contact data live at the *owner* entry
 (e_own[e] == 1, the disk i of the contact i -> j); the other disk reads it through
 ``e_mate``. Every sum is a gather in a fixed order, so a cell's result does not depend
 on the other cells of its batch.
@@ -20,14 +21,13 @@ BOND_NONE, BOND_HOLDS, BOND_BROKEN_TENSION, BOND_BROKEN_SHEAR = 0, 1, 2, 3
 
 
 @ti.func
-def trial_branch(M, i, q, c, s: ti.template(), du: ti.template(), H0: ti.template(),
+def trial_branch(e, i, c, s: ti.template(), du: ti.template(), H0: ti.template(),
                  dE: ti.template(), e_j: ti.template(), e_k: ti.template()):
-    """Committed and trial branch vectors (l0, l) of entry (i, q), mm.
+    """Committed and trial branch vectors (l0, l) of entry e of disk i, mm.
 
     l0 = H0 (s_j - s_i + k) (the periodic cell as one affine map, fractional form);
     l = (I + dE) l0 + du_j - du_i (DESIGN.md section 3).
     """
-    e = i * M + q
     j = e_j[e]
     ds = s[j] - s[i] + e_k[e] * 1.0
     l0 = H0[c] @ ds
@@ -61,10 +61,10 @@ def update_contacts(
         c = d_cell[i]
         if active[c] != 0:
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 if e_own[e] != 0:
                     j = e_j[e]
-                    l0, l = trial_branch(M, i, q, c, s, du, H0, dE, e_j, e_k)
+                    l0, l = trial_branch(e, i, c, s, du, H0, dE, e_j, e_k)
                     d = l.norm()
                     n = l / d
                     t = ti.Vector([-n[1], n[0]])
@@ -110,10 +110,10 @@ def disk_residual(
         if active[c] != 0:
             acc = ti.Vector([0.0, 0.0, 0.0])
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 sgn = -1.0
                 if e_own[e] == 0:
-                    e = e_mate[i * M + q]
+                    e = e_mate[q * e_cnt.shape[0] + i]
                     sgn = 1.0
                 f = contact_force(N[e], T[e], nvec[e])
                 acc += ti.Vector([sgn * f[0], sgn * f[1], -T[e]])
@@ -144,7 +144,7 @@ def cell_residual_stats(
                 big = ti.max(big, rn)
                 sq += rn * rn
                 for q in range(e_cnt[i]):
-                    e = i * M + q
+                    e = q * e_cnt.shape[0] + i
                     if e_own[e] != 0 and status[e] != OPEN:
                         fsum += ti.sqrt(N[e] * N[e] + T[e] * T[e])
                         m += 1
@@ -180,7 +180,7 @@ def cell_stress_fabric(
             nbroken = 0
             for i in range(d0[c], d0[c] + nd[c]):
                 for q in range(e_cnt[i]):
-                    e = i * M + q
+                    e = q * e_cnt.shape[0] + i
                     if e_own[e] != 0:
                         if bond[e] >= BOND_BROKEN_TENSION:
                             nbroken += 1

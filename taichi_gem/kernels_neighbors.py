@@ -1,6 +1,6 @@
 """Neighbour search by cell lists in fractional coordinates (STYLE rule 5).
 
-Each disk i holds up to M neighbour entries e = i*M + q: partner j, integer image shift
+Each disk i holds up to M neighbour entries e = q*n + i (slot-major, n disks): partner j, integer image shift
 k (so the branch vector is l = H (s_j - s_i + k)), the mate entry (j's entry for the
 same pair, shift -k) and whether i owns the contact (j > i, or j == i with k > 0
 lexicographically). Pairs closer than r_i + r_j + skin are listed; contacts are the
@@ -152,7 +152,7 @@ def find_neighbours(
                         l = Hp @ (s_eff[j] - s_eff[i] + k * 1.0)
                         if l.norm() < r[i] + r[j] + skin[c]:
                             if cnt < M:
-                                e = i * M + cnt
+                                e = cnt * e_cnt.shape[0] + i
                                 e_j[e] = j
                                 e_k[e] = k
                                 own = 0
@@ -177,12 +177,12 @@ def find_mates(
         c = d_cell[i]
         if active[c] != 0:
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 j = e_j[e]
                 k = e_k[e]
                 found = -1
                 for p in range(e_cnt[j]):
-                    f = j * M + p
+                    f = p * e_cnt.shape[0] + j
                     if e_j[f] == i and e_k[f][0] == -k[0] and e_k[f][1] == -k[1]:
                         found = f
                 e_mate[e] = found
@@ -210,7 +210,7 @@ def transfer_history(
         c = d_cell[i]
         if active[c] != 0:
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 tv = 0.0
                 bv = 0
                 cn = 0.0
@@ -218,7 +218,7 @@ def transfer_history(
                 dr = 0.0
                 if e_own[e] != 0:
                     for p in range(o_cnt[i]):
-                        f = i * M + p
+                        f = p * e_cnt.shape[0] + i
                         if o_own[f] != 0 and o_j[f] == e_j[e] and o_k[f][0] == e_k[e][0] \
                                 and o_k[f][1] == e_k[e][1]:
                             tv = o_T0[f]
@@ -232,11 +232,11 @@ def transfer_history(
                 ctf[e] = ct
                 dref[e] = dr
             for p in range(o_cnt[i]):
-                f = i * M + p
+                f = p * e_cnt.shape[0] + i
                 if o_own[f] != 0 and (o_bond0[f] == 1 or o_T0[f] != 0.0):
                     found = 0
                     for q in range(e_cnt[i]):
-                        e = i * M + q
+                        e = q * e_cnt.shape[0] + i
                         if e_own[e] != 0 and e_j[e] == o_j[f] and e_k[e][0] == o_k[f][0] \
                                 and e_k[e][1] == o_k[f][1]:
                             found = 1

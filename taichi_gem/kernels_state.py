@@ -25,7 +25,7 @@ def commit_disks(
             theta[i] += du[i][2] / r[i]
             du[i] = ti.Vector([0.0, 0.0, 0.0])
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 if e_own[e] != 0:
                     T0[e] = T[e]
                     if ti.static(bonds):
@@ -58,7 +58,7 @@ def bond_contacts(
         c = d_cell[i]
         if active[c] != 0:
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 if e_own[e] != 0:
                     j = e_j[e]
                     delta = r[i] + r[j] - dist[e]

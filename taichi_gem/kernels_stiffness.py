@@ -47,7 +47,7 @@ def gather_apply(
         if active[c] != 0:
             acc = reg * kn[c] * v[i]
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 if e_own[e] != 0:
                     acc += qc[e]
                 else:
@@ -93,7 +93,7 @@ def exact_contact_stage(
         c = d_cell[i]
         if active[c] != 0:
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 if e_own[e] != 0:
                     out = ti.Vector([0.0, 0.0, 0.0])
                     st = status[e]
@@ -130,7 +130,7 @@ def cell_stress_linear(
             S = ti.Matrix.zero(float, 2, 2)
             for i in range(d0[c], d0[c] + nd[c]):
                 for q in range(e_cnt[i]):
-                    e = i * M + q
+                    e = q * e_cnt.shape[0] + i
                     if e_own[e] != 0 and status[e] != OPEN:
                         j = e_j[e]
                         n = nvec[e]
@@ -144,7 +144,7 @@ def cell_stress_linear(
 # ----------------------------------------------------------------------------------
 # Per-entry operator coefficients and the fused per-disk matvecs.
 #
-# Every entry e of disk i (partner j) stores its contact's linear response in i's own
+# Every entry e = q*n + i of disk i (partner j) stores its contact's linear response in i's own
 # frame, so that (K v)_i = reg kn v_i + sum_e J_e (v_j[:2] - v_i[:2], v_i[2] + v_j[2]).
 # For the owner J_e is the owner-frame block J; for the other disk it is S J S with
 # S = diag(-1, -1, 1) (the branch vector reversed). K_S needs only (n_i, kn_e, kt_e):
@@ -186,7 +186,7 @@ def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu, slip_reg):
 def operator_coefficients(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), kt: ti.types.ndarray(), mu: ti.types.ndarray(),
-    reg: float, slip_factor: float, slip_reg: float,
+    reg: float, slip_factor: float, slip_reg: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
     status: ti.types.ndarray(), N: ti.types.ndarray(), T: ti.types.ndarray(),
     nvec: ti.types.ndarray(), dist: ti.types.ndarray(), lvec: ti.types.ndarray(),
@@ -194,14 +194,15 @@ def operator_coefficients(
     ks_n: ti.types.ndarray(), ks_k: ti.types.ndarray(), kt_J: ti.types.ndarray(),
     Minv: ti.types.ndarray(),
 ):
-    """Per entry, in its disk's frame: K_S coefficients, exact block J_e; and the
-    inverse of each disk's 3x3 diagonal block of K_S + reg kn I (block Jacobi)."""
+    """Per entry, in its disk's frame: K_S coefficients, exact block J_e (with the cell's
+    slip spring slip_reg[c] * kt on sliding contacts); and the inverse of each disk's 3x3
+    diagonal block of K_S + reg kn I (block Jacobi)."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
             B = reg * kn[c] * ti.Matrix.identity(float, 3)
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 o = e
                 sg = 1.0
                 if e_own[e] == 0:
@@ -215,7 +216,7 @@ def operator_coefficients(
                 ks_n[e] = n
                 ks_k[e] = ti.Vector([kne, kte])
                 J = exact_block(st, N[o], T[o], dist[o], nvec[o], lvec[o], l0vec[o],
-                                kn[c], kt[c], mu[c], slip_reg)
+                                kn[c], kt[c], mu[c], slip_reg[c])
                 if sg < 0.0:
                     S = ti.Matrix([[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
                     J = S @ J @ S
@@ -245,7 +246,7 @@ def apply_ks(
             vi = v[i]
             acc = reg * kn[c] * vi
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 vj = v[e_j[e]]
                 n = ks_n[e]
                 k = ks_k[e]
@@ -271,7 +272,7 @@ def apply_kt(
             vi = v[i]
             acc = reg * kn[c] * vi
             for q in range(e_cnt[i]):
-                e = i * M + q
+                e = q * e_cnt.shape[0] + i
                 vj = v[e_j[e]]
                 acc += kt_J[e] @ ti.Vector([vj[0] - vi[0], vj[1] - vi[1], vi[2] + vj[2]])
             y[i] = acc

@@ -89,8 +89,10 @@ class SolverSettings:
         Tangential stiffness of sliding contacts in the symmetric fallback matrix K_S,
         as a fraction of kt (1 = the elastic predictor of the paper's GEM).
     newton_slip_reg : float
-        Tangential spring added to sliding contacts in the Newton matrix, fraction of kt
-        (keeps disks whose contacts all slide from making K_T singular).
+        Initial tangential spring added to sliding contacts in the Newton matrix, fraction
+        of kt (keeps disks whose contacts all slide from making K_T singular); grown
+        tenfold (to at most 0.1) for a cell whose Newton direction fails or does not lower
+        its residual, so easy cells keep Newton's fast convergence.
     tangent_slip_reg : float
         The same, in the three condensation solves of the tangent (small: C stays the
         derivative of the step map to about this relative size on sliding contacts).
@@ -107,7 +109,7 @@ class SolverSettings:
     max_step_fraction: float = 0.05
     reg: float = 1e-9
     slip_factor: float = 1.0
-    newton_slip_reg: float = 0.01
+    newton_slip_reg: float = 1e-4
     tangent_slip_reg: float = 1e-6
     line_search: int = 4
 

@@ -31,6 +31,7 @@ VOIGT_UNITS = np.array(
 
 
 STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell gives up
+SLIP_REG_MAX = 0.1  # largest slip spring (fraction of kt) the Newton matrix grows to
 
 
 class CellTooSmall(ValueError):
@@ -168,10 +169,10 @@ def _grow_entries(b, old, M_new):
     b._alloc_entries(M_new)
 
     def widen(a, fill=0):
-        shape = (b.n, M_old) + a.shape[1:]
-        out = np.full((b.n, M_new) + a.shape[1:], fill, dtype=a.dtype)
-        out[:, :M_old] = a.reshape(shape)
-        return out.reshape((b.n * M_new,) + a.shape[1:])
+        # slot-major: the first M_old planes of n entries are kept, the new ones empty
+        out = np.full((M_new, b.n) + a.shape[1:], fill, dtype=a.dtype)
+        out[:M_old] = a.reshape((M_old, b.n) + a.shape[1:])
+        return out.reshape((M_new * b.n,) + a.shape[1:])
 
     b.e_cnt.from_numpy(host[0])
     for arr, h in zip((b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf, b.ctf, b.dref), host[1:]):
@@ -229,15 +230,16 @@ def residual_stats(batch, mask):
 def prepare_operators(batch, mask, slip_reg=None) -> None:
     """Per-entry K_S and K_T coefficients and the block-Jacobi inverse (masked cells).
 
-    ``slip_reg`` (fraction of kt) is the tangential spring given to sliding contacts in
-    K_T; default the Newton value ``settings.newton_slip_reg``.
+    ``slip_reg`` (fraction of kt, scalar or (C,)) is the tangential spring given to
+    sliding contacts in K_T; default ``settings.newton_slip_reg``.
     """
     b = batch
     st = b.settings
     slip_reg = st.newton_slip_reg if slip_reg is None else slip_reg
+    b.slip_reg.from_numpy(np.broadcast_to(np.asarray(slip_reg, dtype=b.npf), (b.C,)).copy())
     b.set_active(mask)
     ks.operator_coefficients(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, st.reg,
-                             st.slip_factor, float(slip_reg), b.e_cnt, b.e_own, b.e_mate, b.status, b.N, b.T,
+                             st.slip_factor, b.slip_reg, b.e_cnt, b.e_own, b.e_mate, b.status, b.N, b.T,
                              b.nvec, b.dist, b.lvec, b.l0vec, b.ks_n, b.ks_k, b.kt_J, b.Minv)
 
 
@@ -302,6 +304,7 @@ def equilibrate(batch, mask=None) -> StepReport:
     op_s = StiffnessOperator(b, "KS", st.reg)
     op_t = StiffnessOperator(b, "KT", st.reg)
     use_ks = np.zeros(C, dtype=bool)  # this iteration's step by K_S (after a failure)
+    slip_reg = np.full(C, st.newton_slip_reg)  # grown per cell when Newton misbehaves
     history = []
     b.last_history = []  # (residual ratio, K_S-step flag, active) per iteration
     x = b.work["x"]
@@ -328,12 +331,14 @@ def equilibrate(batch, mask=None) -> StepReport:
             break
         iters[act] += 1
         # Newton direction: exact Jacobian by BiCGSTAB; K_S by PCG where that failed
-        prepare_operators(b, act)
+        prepare_operators(b, act, slip_reg)
         ex = act & ~use_ks
         if ex.any():
             kr = bicgstab(b, op_t, b.res, x, ex, st.pcg_rtol, st.max_krylov)
             kry[ex] += kr.iterations[ex]
-            use_ks |= ex & ~kr.converged
+            failed_k = ex & ~kr.converged
+            use_ks |= failed_k
+            slip_reg[failed_k] = np.minimum(10 * slip_reg[failed_k], SLIP_REG_MAX)
         sym = act & use_ks
         if sym.any():
             kr = pcg(b, op_s, b.res, x, sym, st.pcg_rtol, st.max_krylov)
@@ -363,7 +368,9 @@ def equilibrate(batch, mask=None) -> StepReport:
             trying = trying & ~bad2 & (b.merit_np > merit)
         # a Newton direction that did not lower the merit: one K_S step next; a K_S step
         # that did not either: back to the Newton direction
-        use_ks = act & (b.merit_np > merit) & ~use_ks
+        no_help = act & (b.merit_np > merit)
+        slip_reg[no_help & ~use_ks] = np.minimum(10 * slip_reg[no_help & ~use_ks], SLIP_REG_MAX)
+        use_ks = no_help & ~use_ks
         ratio[act] = new[act]
         bad[act] = bad_new[act]
         stale = lists_stale(b, act)
@@ -444,9 +451,9 @@ def tangent(batch, mask=None) -> np.ndarray:
 def _symmetric_cells(b) -> np.ndarray:
     """Cells whose exact Jacobian is symmetric: zero step, no slip, no tangential force."""
     M = b.M
-    T = b.T.to_numpy().reshape(b.n, M)
-    status = b.status.to_numpy().reshape(b.n, M)
-    own = b.e_own.to_numpy().reshape(b.n, M)
+    T = b.entries(b.T)
+    status = b.entries(b.status)
+    own = b.entries(b.e_own)
     cnt = b.e_cnt.to_numpy()
     valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0) & (status != 0)
     bad_disk = np.any(valid & ((np.abs(T) > 0) | (status == 2)), axis=1)

@@ -1,0 +1,568 @@
+"""The FE2 coupling: a :class:`~taichi_gem.batch.CellBatch` as the macro material point.
+
+One periodic cell per Gauss point (cell ``4*e + g`` is Gauss point ``g`` of element ``e``),
+all in one batch. Paper section 3.3, steps (I)-(IV): the macro Newton (``macro.solve_step``)
+asks :meth:`CellMaterial.trial` for the homogenised stress (34) and the consistent tangent
+of every cell under the strain increment of the load step; the cells are re-solved from
+their last committed state with that *total* step strain at every macro iteration (never
+accumulating); a load step is committed only when the macro residual and every cell have
+converged; a step in which any cell fails is cut in half (``macro.solve_path``) down to a
+floor.
+
+Units N, mm, MPa; tension-positive; Voigt ``[11, 22, 12]`` with engineering shear.
+See ``docs/fe2.md``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from macro import (
+    Loads,
+    MaterialFailure,
+    Quadrature,
+    State,
+    StepResult,
+    assemble_internal_force,
+    constrained_dofs,
+    external_force,
+    initial_state,
+    quadrature,
+    solve_path,
+    solve_step,
+)
+from taichi_gem.kernels_neighbors import (
+    ERR_KRYLOV,
+    ERR_LOST_CONTACT,
+    ERR_NONFINITE,
+    ERR_NOT_CONVERGED,
+    ERR_OVERFLOW,
+    ERR_STALLED,
+)
+
+__all__ = [
+    "CellMaterial",
+    "CellStats",
+    "CoupledError",
+    "StressTraction",
+    "StepRecord",
+    "make_cells",
+    "initial_imbalance",
+    "equilibrate_initial",
+    "advance",
+    "run_path",
+]
+
+_BITS = ((ERR_NOT_CONVERGED, "not converged"), (ERR_STALLED, "stalled"),
+         (ERR_NONFINITE, "non-finite"), (ERR_KRYLOV, "tangent solve"),
+         (ERR_LOST_CONTACT, "lost contact"), (ERR_OVERFLOW, "overflow"))
+
+
+class CoupledError(RuntimeError):
+    """A coupled load step failed even at the bisection floor (one-line message)."""
+
+
+def _bits(err: int) -> str:
+    names = [name for bit, name in _BITS if err & bit]
+    return "|".join(names) if names else "none"
+
+
+def gauss_label(gp: int) -> str:
+    """``'gp 5 (element 1, point 1)'`` for Gauss point ``4*e + g``."""
+    return f"gp {gp} (element {gp // 4}, point {gp % 4})"
+
+
+@dataclass
+class CellStats:
+    """Running totals of the cell work (for the progress line and the benchmark).
+
+    Attributes
+    ----------
+    trials : int
+        Calls of :meth:`CellMaterial.trial`.
+    solve_s, tangent_s : float
+        Wall time in the equilibrium solves and in the tangent solves, s.
+    max_iterations : int
+        Largest cell equilibrium iteration count of the last trial.
+    failures : int
+        Trials that raised :class:`~macro.MaterialFailure`.
+    """
+
+    trials: int = 0
+    solve_s: float = 0.0
+    tangent_s: float = 0.0
+    max_iterations: int = 0
+    failures: int = 0
+
+    @property
+    def cell_s(self) -> float:
+        """Total time in the cells, s."""
+        return self.solve_s + self.tangent_s
+
+
+class CellMaterial:
+    """The macro :class:`~macro.MaterialPoint` protocol over a batch of cells.
+
+    Parameters
+    ----------
+    batch : CellBatch
+        One cell per Gauss point, in Gauss-point order (``n_gp = batch.C``).
+    prepare : bool
+        Equilibrate every cell at zero strain and commit (default). A packing prepared at a
+        confining pressure p then gives its initial stress ``Sigma0 ~ -p I`` at E = 0.
+        Pass False when the batch is already committed (e.g. restored from a checkpoint).
+
+    Attributes
+    ----------
+    n_gp : int
+    stress0 : (n_gp, 3) array
+        Stress of the prepared cells at E = 0, MPa (tension-positive, Voigt).
+    committed_stress : (n_gp, 3) array
+        Stress of the last committed state, MPa.
+    last_report : StepReport or None
+        The cell report of the last trial.
+    stats : CellStats
+
+    Raises
+    ------
+    ValueError
+        If a cell does not reach equilibrium at zero strain (names the Gauss points).
+    """
+
+    def __init__(self, batch, *, prepare: bool = True):
+        self.batch = batch
+        self.n_gp = int(batch.C)
+        self.stats = CellStats()
+        self.last_report = None
+        self._trial_stress: np.ndarray | None = None
+        if prepare:
+            rep = batch.solve(np.zeros((2, 2)))
+            if not rep.all_converged:
+                bad = np.flatnonzero(~rep.converged)
+                raise ValueError(
+                    f"{bad.size} of {self.n_gp} cells do not reach equilibrium at zero strain "
+                    f"(first: {gauss_label(int(bad[0]))}, residual {rep.residual[bad[0]]:.3g}): "
+                    "not an equilibrated packing"
+                )
+            batch.commit()
+        self.stress0 = batch.stress_voigt()
+        self.committed_stress = self.stress0.copy()
+
+    # ----------------------------------------------------------------- protocol
+    def trial(self, E_step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Re-solve every cell from its committed state under the step strain ``E_step``.
+
+        Parameters
+        ----------
+        E_step : (n_gp, 3) array
+            Strain increment of the load step (Voigt, engineering shear), from the
+            committed state: the total increment, never a Newton correction.
+
+        Returns
+        -------
+        stress : (n_gp, 3) array
+            Homogenised stress (34), MPa, tension-positive.
+        tangent : (n_gp, 3, 3) array
+            Consistent tangent dSigma/dE by static condensation, MPa.
+
+        Raises
+        ------
+        MaterialFailure
+            When any cell does not reach equilibrium (or gives a non-finite stress or
+            tangent); the message names the Gauss points, residuals and error bits.
+        """
+        from taichi_gem.solver import voigt_to_tensor
+
+        E_step = np.asarray(E_step, dtype=np.float64)
+        if E_step.shape != (self.n_gp, 3):
+            raise ValueError(f"E_step must have shape {(self.n_gp, 3)}, got {E_step.shape}")
+        b = self.batch
+        self.stats.trials += 1
+        t0 = time.perf_counter()
+        rep = b.solve(voigt_to_tensor(E_step))
+        t1 = time.perf_counter()
+        self.stats.solve_s += t1 - t0
+        self.last_report = rep
+        self.stats.max_iterations = int(np.max(rep.iterations, initial=0))
+        if not rep.all_converged:
+            self.stats.failures += 1
+            raise MaterialFailure(self._failure_message(rep, E_step))
+        stress = b.stress_voigt()
+        tangent = b.tangent()
+        self.stats.tangent_s += time.perf_counter() - t1
+        if not (np.all(np.isfinite(stress)) and np.all(np.isfinite(tangent))):
+            gp = int(np.flatnonzero(~np.isfinite(stress).all(1) | ~np.isfinite(tangent).all((1, 2)))[0])
+            self.stats.failures += 1
+            raise MaterialFailure(f"non-finite stress or tangent at {gauss_label(gp)}")
+        self._trial_stress = stress
+        return stress, tangent
+
+    def commit(self) -> None:
+        """Commit every cell's last trial (records broken bonds)."""
+        self.batch.commit()
+        if self._trial_stress is not None:
+            self.committed_stress = self._trial_stress
+        self._trial_stress = None
+
+    def revert(self) -> None:
+        """Discard every cell's trial."""
+        self.batch.revert()
+        self._trial_stress = None
+
+    # ----------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        """Committed state of every cell (``CellBatch.state_dict``) plus the stresses."""
+        out = dict(self.batch.state_dict())
+        out["fe2_stress0"] = self.stress0.copy()
+        out["fe2_committed_stress"] = self.committed_stress.copy()
+        return out
+
+    def load_state(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` into a batch built from the same packings."""
+        d = dict(state)
+        self.stress0 = np.array(d.pop("fe2_stress0"), dtype=np.float64)
+        self.committed_stress = np.array(d.pop("fe2_committed_stress"), dtype=np.float64)
+        self.batch.load_state(d)
+        self._trial_stress = None
+
+    # ----------------------------------------------------------------- helpers
+    def _failure_message(self, rep, E_step, show: int = 4) -> str:
+        bad = np.flatnonzero(~rep.converged)
+        parts = [f"{gauss_label(int(c))}: residual {rep.residual[c]:.3g} after "
+                 f"{int(rep.iterations[c])} iterations, bits {_bits(int(rep.error[c]))}"
+                 for c in bad[:show]]
+        more = f"; and {bad.size - show} more" if bad.size > show else ""
+        return (f"cells at {bad.size} of {self.n_gp} Gauss points did not reach equilibrium "
+                f"(|E_step| up to {np.abs(E_step).max():.3g}): " + "; ".join(parts) + more)
+
+
+def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
+               bond_spread: float = 0.0, seed: int = 0) -> CellMaterial:
+    """Build the batch of one cell per Gauss point and prepare it (equilibrate, bond).
+
+    Parameters
+    ----------
+    packings : Packing or sequence of Packing
+        One packing for every Gauss point, or one per Gauss point.
+    n_gp : int
+    params : ContactParams
+    settings : SolverSettings
+    bonds : {"none", "initial", "initial_stress_free"}
+        ``initial``: bond every touching pair of the equilibrated cell with the strengths of
+        ``params`` (overlap zero at contact: the cell keeps its prestress);
+        ``initial_stress_free``: the same with the overlap at bonding as the bond's zero,
+        so the cell becomes stress free (the bending example's "prepared at 0.1 MPa, then
+        that stress removed").
+    bond_spread : float
+        Random strength factors uniform in ``[1 - s, 1 + s]`` per contact (0: all equal).
+    seed : int
+        Seed of those factors.
+
+    Returns
+    -------
+    CellMaterial
+        Prepared and committed.
+    """
+    from taichi_gem.batch import CellBatch
+
+    if not isinstance(packings, (list, tuple)):
+        packings = [packings] * n_gp
+    if len(packings) != n_gp:
+        raise ValueError(f"{len(packings)} packings for {n_gp} Gauss points")
+    if bonds not in ("none", "initial", "initial_stress_free"):
+        raise ValueError(f"bonds must be none, initial or initial_stress_free, got {bonds!r}")
+    want_bonds = bonds != "none"
+    if want_bonds and not params.cohesive:
+        raise ValueError("bonds requested but the bond strengths cn_MPa and ct_MPa are both 0")
+    batch = CellBatch(list(packings), params, settings, bonds=want_bonds or None)
+    material = CellMaterial(batch, prepare=True)
+    if want_bonds:
+        factors = None
+        if bond_spread > 0:
+            rng = np.random.default_rng(seed)
+            factors = rng.uniform(1 - bond_spread, 1 + bond_spread, batch.n * batch.M)
+        batch.bond_initial_contacts(factors=factors,
+                                    zero_at_bonding=(bonds == "initial_stress_free"))
+        material = CellMaterial(batch, prepare=True)
+    return material
+
+
+# --------------------------------------------------------------------------- loads
+@dataclass(frozen=True, eq=False)
+class StressTraction:
+    """The traction ``Sigma . n`` of a constant stress on an edge set (duck-types a load).
+
+    With ``Sigma`` the cells' initial stress, this is the boundary traction that keeps a
+    prestressed specimen in equilibrium at step 0.
+
+    Attributes
+    ----------
+    edges : str or (k, 2) int array
+    sigma : (3,) array
+        Voigt stress [S11, S22, S12], MPa, tension-positive.
+    """
+
+    edges: object
+    sigma: np.ndarray
+
+    def scaled(self, factor: float) -> "StressTraction":
+        return StressTraction(self.edges, factor * np.asarray(self.sigma, dtype=np.float64))
+
+    def traction(self, x: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """``Sigma n`` at points ``x`` (q, 2) with outward normals (q, 2), MPa."""
+        s = np.asarray(self.sigma, dtype=np.float64)
+        S = np.array([[s[0], s[2]], [s[2], s[1]]])
+        return normal @ S.T
+
+
+def initial_imbalance(mesh, quad: Quadrature, state: State, loads: Loads,
+                      thickness: float = 1.0) -> tuple[float, float]:
+    """Out-of-balance force of a state under the loads, and the reference force.
+
+    Returns
+    -------
+    residual : float
+        ``|R_f|`` with ``R = f_int(Sigma) - f_ext`` on the free dofs, N.
+    reference : float
+        ``|f_ext + r|`` (r the reactions at the constrained dofs), N; at least 1e-300.
+    """
+    fixed, _ = constrained_dofs(mesh, loads.dirichlet)
+    free = np.setdiff1d(np.arange(mesh.n_dofs), fixed)
+    f_ext = external_force(mesh, quad, loads, thickness)
+    R = assemble_internal_force(quad, state.stress, thickness) - f_ext
+    r = np.zeros_like(R)
+    r[fixed] = R[fixed]
+    return float(np.linalg.norm(R[free])), max(float(np.linalg.norm(f_ext + r)), 1e-300)
+
+
+# --------------------------------------------------------------------------- driving
+@dataclass(frozen=True)
+class StepRecord:
+    """One committed load step of the path (the unit of output and checkpoints).
+
+    Attributes
+    ----------
+    step : int
+        Load step number (0 is the initial equilibrium).
+    load_factor : float
+    substeps : int
+        Committed sub-steps (1 without bisection).
+    bisections : int
+    iterations : int
+        Macro Newton iterations summed over the sub-steps.
+    residual : float
+        Final macro residual |R_f|, N.
+    reference : float
+        Its reference force, N.
+    cell_iterations : int
+        Largest cell equilibrium iteration count in the final trial.
+    wall_s, cell_s : float
+        Wall time of the step and the part spent in the cells, s.
+    """
+
+    step: int
+    load_factor: float
+    substeps: int
+    bisections: int
+    iterations: int
+    residual: float
+    reference: float
+    cell_iterations: int
+    wall_s: float
+    cell_s: float
+
+
+def equilibrate_initial(mesh, material, loading: Callable[[float], Loads], *,
+                        quad: Quadrature | None = None, imbalance_tol: float = 0.05,
+                        thickness: float = 1.0, **newton) -> tuple[State, StepResult, float]:
+    """Step 0: the prepared cells' stress against the loads at load factor 0.
+
+    The committed state ``u = 0, Sigma = Sigma0`` is checked first: its out-of-balance
+    force must not exceed ``imbalance_tol`` of the reference force (this catches a
+    prestressed specimen without the matching confining pressure); then one Newton step at
+    load factor 0 removes the remainder (e.g. the small deviatoric part of a real packing's
+    stress) and is committed.
+
+    Returns
+    -------
+    state : State
+        Committed state after step 0.
+    result : StepResult
+    imbalance : float
+        Relative out-of-balance force before step 0.
+
+    Raises
+    ------
+    ValueError
+        If the initial imbalance is too large (one line, with the numbers).
+    CoupledError
+        If step 0 does not converge.
+    """
+    quad = quadrature(mesh) if quad is None else quad
+    newton = with_force_floor(mesh, material, newton)
+    state = initial_state(mesh, material, quad)
+    loads = loading(0.0)
+    res, ref = initial_imbalance(mesh, quad, state, loads, thickness)
+    mean_f = float(np.abs(external_force(mesh, quad, loads, thickness)).sum())
+    scale = max(ref, mean_f, 1e-300)
+    rel = res / scale if res > 1e-12 * max(scale, 1.0) else 0.0
+    if rel > imbalance_tol:
+        s0 = np.mean(getattr(material, "stress0", state.stress), axis=0)
+        raise ValueError(
+            f"the initial stress is not in equilibrium with the loads at load factor 0: "
+            f"|R| = {res:.4g} N is {rel:.3g} of the reference {scale:.4g} N (allowed "
+            f"{imbalance_tol:g}); mean cell stress Sigma0 = [{s0[0]:.4g}, {s0[1]:.4g}, "
+            f"{s0[2]:.4g}] MPa: apply the matching confining pressure (or a cell_traction) "
+            f"on the free boundaries"
+        )
+    rtol, atol = newton.get("rtol", 1e-8), newton.get("atol", 1e-12)
+    if res <= rtol * max(ref, atol):  # already in equilibrium: nothing to solve
+        fixed, _ = constrained_dofs(mesh, loads.dirichlet)
+        f_ext = external_force(mesh, quad, loads, thickness)
+        r = np.zeros(mesh.n_dofs)
+        r[fixed] = (assemble_internal_force(quad, state.stress, thickness) - f_ext)[fixed]
+        return state, StepResult(True, state, r, f_ext, 0, (res,), max(ref, atol),
+                                 "initial state in equilibrium", 0.0), rel
+    result = solve_step(mesh, material, state, loads, quad=quad, thickness=thickness, **newton)
+    if not result.converged:
+        material.revert()
+        raise CoupledError(f"step 0 (initial equilibrium) did not converge: {result.message}")
+    material.commit()
+    return result.state, replace_factor(result, 0.0), rel
+
+
+def replace_factor(result: StepResult, lam: float) -> StepResult:
+    from dataclasses import replace
+
+    return replace(result, load_factor=lam)
+
+
+def advance(mesh, material, loading: Callable[[float], Loads], state: State, start: float,
+            target: float, *, quad: Quadrature | None = None, max_bisections: int = 6,
+            grow: float = 2.0, on_substep=None, **newton):
+    """One load step ``start -> target`` with automatic bisection (``macro.solve_path``).
+
+    Parameters
+    ----------
+    max_bisections : int
+        Floor of the sub-step: ``|target - start| / 2**max_bisections``.
+    on_substep : callable, optional
+        ``on_substep(load_factor, StepResult)`` after every committed sub-step.
+    **newton
+        ``rtol``, ``utol``, ``atol``, ``uatol``, ``max_iter``, ``thickness``.
+
+    Returns
+    -------
+    PathResult
+        ``results[0]`` is the final sub-step; ``state`` the committed state at ``target``.
+
+    Raises
+    ------
+    CoupledError
+        One line: the load step, the load factor reached, the floor, the last residual and
+        why (for a cell failure: which Gauss points).
+    """
+    quad = quadrature(mesh) if quad is None else quad
+    newton = with_force_floor(mesh, material, newton)
+    span = float(target) - float(start)
+    floor = abs(span) / 2.0 ** int(max_bisections) if span != 0 else None
+    try:
+        return solve_path(mesh, material, loading, [float(target)], state=state,
+                          start=float(start), min_step=floor, grow=grow, callback=on_substep,
+                          quad=quad, **newton)
+    except RuntimeError as exc:
+        raise CoupledError(str(exc).replace("load step 1 ", "load step ", 1)) from None
+
+
+def run_path(mesh, material, loading: Callable[[float], Loads], factors: Sequence[float], *,
+             state: State | None = None, first_step: int = 1, start: float = 0.0,
+             quad: Quadrature | None = None, max_bisections: int = 6, grow: float = 2.0,
+             on_step=None, **newton) -> tuple[State, list[StepRecord]]:
+    """Walk load factors ``factors[first_step:]``, one :func:`advance` per entry.
+
+    ``factors[0]`` is the initial state's load factor; ``state`` (default: step 0 by
+    :func:`equilibrate_initial`) is the committed state at ``factors[first_step - 1]`` (or
+    ``start``). ``on_step(record, result, state)`` is called after every committed load
+    step (write output, checkpoints, progress).
+
+    Returns
+    -------
+    state : State
+        Final committed state.
+    records : list of StepRecord
+        One per load step run here.
+    """
+    quad = quadrature(mesh) if quad is None else quad
+    newton = with_force_floor(mesh, material, newton)
+    records = []
+    if state is None:
+        t0 = time.perf_counter()
+        c0 = _cell_time(material)
+        state, res0, _ = equilibrate_initial(mesh, material, loading, quad=quad, **newton)
+        rec = _record(0, 0.0, [res0], 0, material, time.perf_counter() - t0,
+                      _cell_time(material) - c0)
+        records.append(rec)
+        if on_step is not None:
+            on_step(rec, res0, state)
+        lam = float(factors[0])
+    else:
+        lam = float(factors[first_step - 1]) if first_step > 0 else float(start)
+    for k in range(first_step, len(factors)):
+        t0 = time.perf_counter()
+        c0 = _cell_time(material)
+        subs = []
+        pr = advance(mesh, material, loading, state, lam, factors[k], quad=quad,
+                     max_bisections=max_bisections, grow=grow,
+                     on_substep=lambda f, r: subs.append(r), **newton)
+        state, lam = pr.state, float(factors[k])
+        rec = _record(k, lam, subs, pr.bisections, material, time.perf_counter() - t0,
+                      _cell_time(material) - c0)
+        records.append(rec)
+        if on_step is not None:
+            on_step(rec, pr.results[-1], state)
+    return state, records
+
+
+def force_floor(mesh, material) -> float:
+    """Absolute residual floor of the macro Newton, N: ``100 eps kn_max L`` with ``L`` the
+    mesh size (the rounding noise of cell forces, summed over the mesh), so that a
+    stress-free, unloaded state counts as converged; 0 for a material without cells."""
+    batch = getattr(material, "batch", None)
+    if batch is None:
+        return 0.0
+    eps = float(np.finfo(batch.npf).eps)
+    return 100 * eps * float(np.max(batch.kn_np)) * float(np.ptp(mesh.nodes, axis=0).max())
+
+
+def with_force_floor(mesh, material, newton: dict) -> dict:
+    """``newton`` with ``atol`` set so that ``rtol * atol`` is :func:`force_floor` (unless
+    ``atol`` is given). ``macro.solve_step`` accepts ``|R| <= rtol * max(ref, atol)``."""
+    newton = dict(newton)
+    if newton.get("atol") is None:
+        floor = force_floor(mesh, material)
+        if floor > 0:
+            newton["atol"] = floor / newton.get("rtol", 1e-8)
+        else:
+            newton.pop("atol", None)
+    return newton
+
+
+def _cell_time(material) -> float:
+    stats = getattr(material, "stats", None)
+    return stats.cell_s if stats is not None else 0.0
+
+
+def _record(k, lam, subs, bisections, material, wall, cell) -> StepRecord:
+    last = subs[-1]
+    stats = getattr(material, "stats", None)
+    return StepRecord(
+        step=int(k), load_factor=float(lam), substeps=len(subs), bisections=int(bisections),
+        iterations=int(sum(r.iterations for r in subs)), residual=float(last.residual),
+        reference=float(last.reference),
+        cell_iterations=int(stats.max_iterations) if stats is not None else 0,
+        wall_s=float(wall), cell_s=float(cell),
+    )
