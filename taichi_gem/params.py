@@ -68,7 +68,10 @@ class SolverSettings:
         + 100 eps kn L (the rounding noise of forces in a cell of size L, so that a
         stress-free cell converges too).
     pcg_rtol : float
-        Relative residual reduction asked of each inner PCG solve (inexact Newton).
+        Relative residual reduction asked of each inner Krylov solve (inexact Newton).
+        A loose 0.3 is both faster and more robust than 1e-3 on frictional cells
+        (measured: five 5e-4 compression steps on 64 cells, 3.3 s vs 21.8 s, and 1e-3
+        failed one step); the outer tolerance tol_eq alone sets the accuracy.
     tangent_rtol : float
         Relative residual of the three condensation solves for the tangent C.
     max_newton : int
@@ -101,7 +104,7 @@ class SolverSettings:
     """
 
     tol_eq: float = 1e-8
-    pcg_rtol: float = 1e-3
+    pcg_rtol: float = 0.3
     tangent_rtol: float = 1e-8
     max_newton: int = 200
     max_krylov: int = 400

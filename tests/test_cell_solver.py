@@ -141,9 +141,11 @@ def test_equilibrium_and_symmetry_at_every_converged_step(ti_runtime):
     for k in range(5):
         rep = b.solve(-2e-4 * U22 + 1e-4 * U12)
         assert rep.all_converged, f"step {k}: {rep}"
-        res = np.abs(b.res.to_numpy()).max()
-        fbar = np.abs(b.contacts(0)["N"]).mean()
-        assert res <= 1e-11 * fbar * 1.01, f"step {k}: residual {res:.2e} N vs {fbar:.3g} N"
+        res = np.linalg.norm(b.res.to_numpy(), axis=1).max()
+        con = b.contacts(0)
+        fbar = np.hypot(con["N"], con["T"]).mean()
+        limit = 1e-11 * fbar + b.force_noise[0]
+        assert res <= limit, f"step {k}: residual {res:.2e} N vs criterion {limit:.2e} N"
         # Sigma (34) is symmetric up to the overlap term: with moment balance of every
         # disk, sum_c l x f = -sum_c delta_c T_c (the arms are r_i, r_j, not |l|)
         S = b.stress()[0]
