@@ -351,3 +351,38 @@ def test_checkpoint_restores_a_run_bitwise(ti_runtime):
     assert np.array_equal(ref.stress(), b2.stress()), "resumed stress differs"
     assert np.array_equal(ref.s.to_numpy(), b2.s.to_numpy()), "resumed positions differ"
     assert np.array_equal(ref.T0.to_numpy(), b2.T0.to_numpy()), "resumed contact history differs"
+
+
+def test_commit_and_revert_act_per_cell(ti_runtime):
+    a, c = jammed_hex(6, 6, seed=17), jammed_hex(6, 6, seed=18)
+    b = equilibrated([a, c])
+    S0 = b.stress().copy()
+    b.solve(-5e-4 * U22)
+    S1 = b.stress().copy()
+    b.commit(cells=[0])
+    b.revert(cells=[1])
+    # committing folds du into s (rounding only): the stress is the trial's to 1e-12
+    assert np.allclose(b.stress()[0], S1[0], rtol=0, atol=1e-12 * np.abs(S1[0]).max()), \
+        f"committed cell changed its stress: {b.stress()[0]} vs {S1[0]}"
+    assert np.array_equal(b.stress()[1], S0[1]), "reverted cell is back at its committed state"
+    assert np.allclose(b.H0_np[0], (np.eye(2) - 5e-4 * U22) @ a.H) and np.allclose(b.H0_np[1], c.H)
+
+
+def test_float32_run_tracks_float64(tmp_path):
+    """A separate process (Taichi's precision is fixed per process): bonded hexagon in f32."""
+    import subprocess
+    import sys
+
+    from taichi_gem.packing import write_packing
+
+    pk = tmp_path / "hex.csv"
+    write_packing(pk, hexagonal_packing(4, 4, 0.5))
+    r = subprocess.run([sys.executable, "-m", "taichi_gem.cli", "rve", str(pk), "--precision",
+                        "float32", "--cn", "1", "--ct", "1", "--strain", "1,0,0", "--to", "1e-4",
+                        "--steps", "2", "--tol", "1e-4", "--out", str(tmp_path / "c.csv"),
+                        "--tangent", str(tmp_path / "t.csv")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "precision=float32" in r.stdout
+    C = np.loadtxt(tmp_path / "t.csv", delimiter=",")
+    lam, mu = math.sqrt(3) / 4 * 15, math.sqrt(3) / 4 * 85
+    assert abs(C[0, 0] - (lam + 2 * mu)) / (lam + 2 * mu) < 1e-5, C
