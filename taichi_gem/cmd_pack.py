@@ -97,16 +97,19 @@ def run(args) -> int:
     import taichi_gem
     from taichi_gem import generate as gen
     from taichi_gem.packing import read_packing, write_packing
+    from taichi_gem.sizes import Grading
 
     common = dict(tol_pressure=args.tol_pressure, tol_force=args.tol_force,
                   tol_shear=args.tol_shear, tol_aspect=args.tol_aspect, max_iter=args.max_iter,
                   max_attempts=args.max_attempts, progress=not args.no_progress)
+    # read the inputs before Taichi starts, so that a bad file fails fast
     if args.source is not None:
-        reference = read_packing(args.source, cell=args.cell)  # before Taichi starts
+        reference = read_packing(args.source, cell=args.cell)
+    grading = Grading.from_csv(args.sizes) if args.sizes is not None else None
     rt = taichi_gem.init(arch=args.arch, precision=args.precision)
     if args.source is None:
         seed = 1 if args.seed is None else args.seed
-        packing, report = gen.generate(args.n, args.pressure, args.kn, seed, args.sizes,
+        packing, report = gen.generate(args.n, args.pressure, args.kn, seed, grading,
                                        args.aspect, **common)
         extra = {}
     else:

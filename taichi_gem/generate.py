@@ -1131,6 +1131,8 @@ def subcell_batch(reference: Packing, windows: Sequence[SubcellSpec], pressure: 
         MPa.
     kn : float
         N/mm.
+    tol_void : float
+        Relative tolerance on the void ratio against the reference's.
     {options}
     Returns
     -------
@@ -1186,6 +1188,8 @@ def subcell(reference: Packing, lam: float, aspect: float = 1.0, pressure: float
         Normal stiffness, N/mm.
     origin : (float, float)
         Lower-left corner of the window in the reference, mm.
+    tol_void : float
+        Relative tolerance on the void ratio against the reference's.
     {options}
     Returns
     -------
@@ -1199,5 +1203,5 @@ def subcell(reference: Packing, lam: float, aspect: float = 1.0, pressure: float
 
 
 for _f in (generate, generate_batch, subcell_batch, subcell):
-    _f.__doc__ = _f.__doc__.replace("    {options}\n", _OPTIONS_DOC.lstrip("\n"))
+    _f.__doc__ = _f.__doc__.replace("    {options}\n", _OPTIONS_DOC.lstrip("\n") + "\n")
 del _f

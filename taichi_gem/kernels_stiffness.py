@@ -160,26 +160,21 @@ def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu, slip_reg):
     problem is indeterminate), which makes the Newton matrix singular.
     """
     t = ti.Vector([-n[1], n[0]])
-    J = ti.Matrix.zero(float, 3, 3)
-    if st != OPEN:
-        ddl = ti.Vector([0.0, 0.0])  # d(dT)/d(dl)
-        ddw = 0.0  # d(dT)/d(dW)
-        if st == SLIP:
-            ddl = -(mu if Tc > 0.0 else -mu) * kn * n - slip_reg * kt * t
-            ddw = slip_reg * kt
-        else:
-            ddl = -kt * (1.0 - n.dot(l - l0) / d) * t
-            ddw = kt
-        Juu = (-kn * n.outer_product(n) + (Nc / d) * t.outer_product(t)
-               - (Tc / d) * n.outer_product(t) + t.outer_product(ddl))
-        for a, b in ti.static(ti.ndrange(2, 2)):
-            J[a, b] = Juu[a, b]
-        J[0, 2] = t[0] * ddw
-        J[1, 2] = t[1] * ddw
-        J[2, 0] = ddl[0]
-        J[2, 1] = ddl[1]
-        J[2, 2] = ddw
-    return J
+    # built by one constructor (no component stores inside branches: Taichi 1.7.4)
+    ddl = ti.Vector([0.0, 0.0])  # d(dT)/d(dl)
+    ddw = 0.0  # d(dT)/d(dW)
+    live = 1.0 if st != OPEN else 0.0
+    if st == SLIP:
+        ddl = -(mu if Tc > 0.0 else -mu) * kn * n - slip_reg * kt * t
+        ddw = slip_reg * kt
+    else:
+        ddl = -kt * (1.0 - n.dot(l - l0) / d) * t
+        ddw = kt
+    Juu = (-kn * n.outer_product(n) + (Nc / d) * t.outer_product(t)
+           - (Tc / d) * n.outer_product(t) + t.outer_product(ddl))
+    return live * ti.Matrix([[Juu[0, 0], Juu[0, 1], t[0] * ddw],
+                             [Juu[1, 0], Juu[1, 1], t[1] * ddw],
+                             [ddl[0], ddl[1], ddw]])
 
 
 @ti.kernel

@@ -122,56 +122,66 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
 
 
 def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
-    """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero)."""
-    w = batch.work
+    """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero).
+
+    The vector updates and their reductions are fused into per-cell passes
+    (:mod:`taichi_gem.kernels_krylov`): five launches per iteration besides the two
+    matvecs and two preconditioner applications.
+    """
+    b = batch
+    w = b.work
     r, rhat, p, v, s, t, z = w["r"], w["rhat"], w["p"], w["v"], w["s"], w["t"], w["z"]
     phat = w["q"]
     mask = np.asarray(mask, dtype=bool)
-    C = batch.C
+    C = b.C
     zeros, ones = np.zeros(C), np.ones(C)
-    batch.set_active(mask)
-    _lincomb(batch, zeros, rhs, zeros, rhs, x)
-    _lincomb(batch, ones, rhs, zeros, rhs, r)
-    _lincomb(batch, ones, rhs, zeros, rhs, rhat)
-    _lincomb(batch, zeros, rhs, zeros, rhs, p)
-    _lincomb(batch, zeros, rhs, zeros, rhs, v)
-    bnorm = np.sqrt(_dot(batch, r, r))
-    rho = np.ones(C)
+    b.set_active(mask)
+    _lincomb(b, zeros, rhs, zeros, rhs, x)
+    _lincomb(b, ones, rhs, zeros, rhs, r)
+    _lincomb(b, ones, rhs, zeros, rhs, rhat)
+    _lincomb(b, zeros, rhs, zeros, rhs, p)
+    _lincomb(b, zeros, rhs, zeros, rhs, v)
+    bnorm = np.sqrt(_dot(b, r, r))
+    rho_prev = np.ones(C)
+    rho = bnorm**2  # rhat . r with rhat = r
     alpha = np.ones(C)
     omega = np.ones(C)
     iters = np.zeros(C, dtype=np.int64)
     relres = np.zeros(C)
     act = mask & (bnorm > 0)
     conv = mask & ~act
+    cs = b.cell_scal
     for _ in range(maxit):
         if not act.any():
             break
-        batch.set_active(act)
-        rho_new = _dot(batch, rhat, r)
-        beta = _safe_div(rho_new, rho) * _safe_div(alpha, omega)
-        rho = rho_new
-        _lincomb(batch, ones, p, -omega, v, p)  # p = p - omega v
-        _lincomb(batch, ones, r, beta, p, p)  # p = r + beta p
-        kk.precondition(batch.d_cell, batch.active, batch.Minv, p, phat)
+        b.set_active(act)
+        beta = _safe_div(rho, rho_prev) * _safe_div(alpha, omega)
+        cs["a"].from_numpy(beta.astype(b.npf))
+        cs["b"].from_numpy(omega.astype(b.npf))
+        kk.bicg_direction(b.d_cell, b.active, cs["a"], cs["b"], r, v, p)
+        kk.precondition(b.d_cell, b.active, b.Minv, p, phat)
         op.apply(phat, v)
-        alpha = _safe_div(rho, _dot(batch, rhat, v))
-        _lincomb(batch, ones, r, -alpha, v, s)  # s = r - alpha v
-        _lincomb(batch, ones, x, alpha, phat, x)  # x += alpha phat
-        ss = _dot(batch, s, s, "c")
+        alpha = _safe_div(rho, _dot(b, rhat, v))
+        cs["a"].from_numpy(alpha.astype(b.npf))
+        kk.bicg_half_step(b.d0, b.nd, b.active, cs["a"], r, v, phat, s, x, cs["c"])
+        ss = cs["c"].to_numpy().astype(np.float64)
         iters[act] += 1
         relres[act] = np.sqrt(ss[act]) / bnorm[act]
         early = act & (relres <= rtol)
         conv |= early
         act2 = act & ~early
         if act2.any():
-            batch.set_active(act2)
-            kk.precondition(batch.d_cell, batch.active, batch.Minv, s, z)
+            b.set_active(act2)
+            kk.precondition(b.d_cell, b.active, b.Minv, s, z)
             op.apply(z, t)
-            tt = _dot(batch, t, t, "c")
-            omega = _safe_div(_dot(batch, t, s), tt)
-            _lincomb(batch, ones, x, omega, z, x)  # x += omega z
-            _lincomb(batch, ones, s, -omega, t, r)  # r = s - omega t
-            rr = _dot(batch, r, r, "c")
+            kk.two_dots(b.d0, b.nd, b.active, t, s, cs["c"], cs["d"])
+            omega = _safe_div(cs["d"].to_numpy().astype(np.float64),
+                              cs["c"].to_numpy().astype(np.float64))
+            cs["b"].from_numpy(omega.astype(b.npf))
+            kk.bicg_full_step(b.d0, b.nd, b.active, cs["b"], s, t, z, rhat, x, r, cs["c"],
+                              cs["d"])
+            rr = cs["c"].to_numpy().astype(np.float64)
+            rho_prev, rho = rho, cs["d"].to_numpy().astype(np.float64)
             relres[act2] = np.sqrt(rr[act2]) / bnorm[act2]
             ok = act2 & (relres <= rtol)
             conv |= ok
@@ -179,5 +189,5 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
             act = act2 & ~ok & ~breakdown
         else:
             act = act2
-    batch.set_active(mask)
+    b.set_active(mask)
     return KrylovResult(iters, relres, conv)

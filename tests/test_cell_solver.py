@@ -386,3 +386,22 @@ def test_float32_run_tracks_float64(tmp_path):
     C = np.loadtxt(tmp_path / "t.csv", delimiter=",")
     lam, mu = math.sqrt(3) / 4 * 15, math.sqrt(3) / 4 * 85
     assert abs(C[0, 0] - (lam + 2 * mu)) / (lam + 2 * mu) < 1e-5, C
+
+
+def test_step_cap_limits_each_disk(ti_runtime):
+    """add_clamped caps translation and r*rotation at frac * r, leaves small steps alone."""
+    from taichi_gem import kernels_krylov as kk
+
+    b = batch_of([jammed_hex(4, 4, seed=19)])
+    n = b.n
+    dx = np.zeros((n, 3))
+    dx[0] = [3.0, 4.0, -2.0]  # far beyond 0.05 r
+    dx[1] = [1e-4, -2e-4, 1e-4]  # well inside
+    b.work["x"].from_numpy(dx)
+    b.du.fill(0)
+    b.set_active(np.ones(1, np.int32))
+    kk.add_clamped(b.d_cell, b.active, b.r, 0.05, b.work["x"], b.du)
+    du = b.du.to_numpy()
+    cap = 0.05 * b.r_np[0]
+    assert np.allclose(du[0], [0.6 * cap, 0.8 * cap, -cap], rtol=1e-12), du[0]
+    assert np.array_equal(du[1], dx[1]) and np.all(du[2:] == 0)

@@ -7,19 +7,24 @@ batch independence, both kernel layouts), regression on the shipped packings.
 
 import math
 import os
+import re
 
 import numpy as np
 import pytest
+from conftest import tol
 
 from taichi_gem import generate as gen
-from taichi_gem.packing import hexagonal_packing, read_packing, write_packing
+from taichi_gem.packing import Packing, hexagonal_packing, read_packing, write_packing
 from taichi_gem.sizes import DEFAULT_GRADING, Grading, GradingError, diameters
 
 P, KN = 0.2, 50.0
 
+# stopping tolerance on stress and force balance (float32 cannot balance forces to 1e-4)
+TOL = tol(1e-4, 1e-3)
+STOP = dict(tol_pressure=TOL, tol_force=TOL)
 # small packings: loose shape tolerances keep test time low; the defaults are exercised
 # by the CLI test and the shipped files
-FAST = dict(tol_shear=0.05, tol_aspect=0.05)
+FAST = dict(STOP, tol_shear=0.05, tol_aspect=0.05)
 
 
 def brute_force(packing, kn):
@@ -49,15 +54,15 @@ def brute_force(packing, kn):
 @pytest.fixture(scope="module")
 def small(ti_runtime):
     """A 64-disk packing at p = 0.2 MPa (generated once for several tests)."""
-    return gen.generate(64, P, KN, seed=3, tol_aspect=0.05)
+    return gen.generate(64, P, KN, seed=3, tol_aspect=0.05, **STOP)
 
 
 def test_small_packing_meets_pressure_and_balance(small):
     pk, rep = small
     assert pk.n == 64
     assert rep.pressure_error <= 1e-2, f"pressure error {rep.pressure_error:.3e}"
-    assert rep.stress_error <= 1e-4, f"max |Sigma_aa + p|/p = {rep.stress_error:.3e}"
-    assert rep.unbalanced_force_ratio <= 1e-4, f"unbalanced ratio {rep.unbalanced_force_ratio:.3e}"
+    assert rep.stress_error <= TOL, f"max |Sigma_aa + p|/p = {rep.stress_error:.3e}"
+    assert rep.unbalanced_force_ratio <= TOL, f"unbalanced ratio {rep.unbalanced_force_ratio:.3e}"
     assert rep.shear_ratio <= 1e-2, f"|Sigma12|/p = {rep.shear_ratio:.3e}"
     assert 3.5 < rep.coordination < 5.0, f"coordination {rep.coordination}"
     assert 0.1 < rep.void_ratio < 0.3, f"void ratio {rep.void_ratio}"
@@ -77,18 +82,17 @@ def test_stress_from_file_matches_brute_force(small, tmp_path):
     mean_n = -np.trace(sigma) * back.area  # sum N|l|
     ratio = np.linalg.norm(F, axis=1).max() / (mean_n / max(ncontacts, 1))
     assert ratio < 1e-2, f"max net force / mean N|l| = {ratio:.2e}"
-    i, j, _ = gen.find_contacts(back)
-    d = np.linalg.norm(_, axis=1)
-    assert np.count_nonzero(back.r[i] + back.r[j] - d > 0) == ncontacts == rep.n_contacts, (
-        f"contacts: find_contacts {np.count_nonzero(back.r[i] + back.r[j] - d > 0)}, "
-        f"brute force {ncontacts}, report {rep.n_contacts}")
+    i, j, l = gen.find_contacts(back)
+    n_fast = int(np.count_nonzero(back.r[i] + back.r[j] - np.linalg.norm(l, axis=1) > 0))
+    assert n_fast == ncontacts == rep.n_contacts, (
+        f"contacts: find_contacts {n_fast}, brute force {ncontacts}, report {rep.n_contacts}")
 
 
 def test_measure_on_overlapping_hexagonal_lattice_closed_form():
     a = 1.0  # centre spacing, mm
     hexa = hexagonal_packing(6, 4, radius=a / 2)
     delta = 1e-3
-    pk = type(hexa)(hexa.x, hexa.r + delta / 2, hexa.cell)
+    pk = Packing(hexa.x, hexa.r + delta / 2, hexa.cell)
     rep = gen.measure(pk, KN)
     p_exact = math.sqrt(3.0) * KN * delta / a  # 6 contacts, sum n(x)n over 3 directions = 3/2 I
     assert rep.pressure == pytest.approx(p_exact, rel=1e-6), (rep.pressure, p_exact)
@@ -102,8 +106,7 @@ def test_measure_on_overlapping_hexagonal_lattice_closed_form():
 
 def test_find_contacts_in_a_cell_smaller_than_the_cutoff():
     # two disks in a cell narrower than a diameter: contacts with their own images
-    pk = type(hexagonal_packing(1, 2))(np.array([[0.2, 0.3], [0.7, 1.1]]), np.array([0.5, 0.45]),
-                                       np.array([0.9, 1.6]))
+    pk = Packing(np.array([[0.2, 0.3], [0.7, 1.1]]), np.array([0.5, 0.45]), np.array([0.9, 1.6]))
     i, j, l = gen.find_contacts(pk)
     d = np.linalg.norm(l, axis=1)
     n_fast = int(np.count_nonzero(pk.r[i] + pk.r[j] - d > 0))
@@ -147,9 +150,9 @@ def test_same_seed_same_packing(ti_runtime):
 
 def test_a_cell_gives_the_same_packing_alone_or_in_a_batch(ti_runtime):
     # eight 200-disk cells restarting and converging at different times (default criteria)
-    batch = gen.generate_batch([gen.PackingSpec(200, seed=s) for s in range(1, 9)])
+    batch = gen.generate_batch([gen.PackingSpec(200, seed=s) for s in range(1, 9)], **STOP)
     for seed in (3, 4):
-        pk, rep = gen.generate(200, seed=seed)
+        pk, rep = gen.generate(200, seed=seed, **STOP)
         pb, rb = batch[seed - 1]
         assert np.array_equal(pk.x, pb.x) and np.array_equal(pk.cell, pb.cell), (
             f"seed {seed}: alone {rep.iterations} iterations / {rep.attempts} attempts, "
@@ -158,7 +161,7 @@ def test_a_cell_gives_the_same_packing_alone_or_in_a_batch(ti_runtime):
 
 
 def test_flat_and_per_cell_layouts_agree(ti_runtime):
-    kw = dict(tol_shear=math.inf, tol_aspect=math.inf, max_attempts=1)
+    kw = dict(STOP, tol_shear=math.inf, tol_aspect=math.inf, max_attempts=1)
     specs = [gen.PackingSpec(24, seed=7), gen.PackingSpec(30, seed=8, aspect=1.5)]
     cells = gen.generate_batch(specs, mode="cells", **kw)
     flat = gen.generate_batch(specs, mode="flat", **kw)
@@ -172,17 +175,18 @@ def test_aspect_two_cell(ti_runtime):
     pk, rep = gen.generate(60, P, KN, seed=2, aspect=2.0, **FAST)
     asp = pk.cell[1] / pk.cell[0]
     assert abs(asp / 2.0 - 1) <= FAST["tol_aspect"], f"aspect {asp:.4f}"
-    assert rep.stress_error <= 1e-4, rep.stress_error
+    assert rep.stress_error <= TOL, rep.stress_error
 
 
 def test_subcells_keep_the_void_ratio(ti_runtime):
     ref = read_packing(gen.reference_packing_path())
     e_ref = ref.void_ratio()
-    res = gen.subcell_batch(ref, [gen.SubcellSpec(0.4, 1.0), gen.SubcellSpec(0.4, 2.0)], P, KN)
+    res = gen.subcell_batch(ref, [gen.SubcellSpec(0.4, 1.0), gen.SubcellSpec(0.4, 2.0)], P, KN,
+                            **STOP)
     for (pk, rep), asp in zip(res, (1.0, 2.0)):
         assert abs(rep.void_ratio / e_ref - 1) <= 0.02, (
             f"aspect {asp}: void ratio {rep.void_ratio:.4f} vs reference {e_ref:.4f}")
-        assert rep.stress_error <= 1e-4 and rep.unbalanced_force_ratio <= 1e-4, rep
+        assert rep.stress_error <= TOL and rep.unbalanced_force_ratio <= TOL, rep
         assert abs((pk.cell[1] / pk.cell[0]) / asp - 1) <= 0.02, pk.cell
         lam = pk.cell.sum() / ref.cell.sum()
         assert abs(lam - 0.4) < 0.02, f"lambda after re-equilibration {lam:.4f}"
@@ -276,7 +280,8 @@ def test_cli_writes_a_readable_deterministic_file(ti_runtime, tmp_path, capsys):
     outs = [tmp_path / "a.csv", tmp_path / "b.csv"]
     for out in outs:
         rc = main(["pack", *_cli_flags(), "--n", "24", "--seed", "2", "--pressure", "0.2",
-                   "--kn", "50", "--out", str(out), "--no-progress"])
+                   "--kn", "50", "--out", str(out), "--no-progress",
+                   "--tol-pressure", str(TOL), "--tol-force", str(TOL)])
         assert rc == 0
     printed = capsys.readouterr().out
     assert "void ratio" in printed and "wrote" in printed, printed
@@ -307,6 +312,4 @@ def test_cli_bad_arguments(argv, match, capsys):
     assert main(["pack", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("taichi-gem pack: error:") and len(err.splitlines()) == 1, err
-    import re
-
     assert re.search(match, err), err
