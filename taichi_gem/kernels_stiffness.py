@@ -56,56 +56,28 @@ def gather_apply(
             y[i] = acc
 
 
-@ti.func
-def exact_response(st, Nc, Tc, d, n, l, l0, kn, kt, mu, dl, dW):
-    """Exact linearization (df_j, dT) of the trial step map of one contact.
-
-    dn = t (t.dl)/|l|, dt = -n (t.dl)/|l|, dN = -kn n.dl;
-    stick/bonded: dT = -kt (dt.(l - l0) + t.dl - dW); slip: dT = sign(T) mu dN;
-    df = dN n + N dn + dT t + T dt.
-    """
-    t = ti.Vector([-n[1], n[0]])
-    tdl = t.dot(dl)
-    dn = t * (tdl / d)
-    dt = -n * (tdl / d)
-    dN = -kn * n.dot(dl)
-    dT = 0.0 * dN
-    if st == SLIP:
-        dT = (mu if Tc > 0.0 else -mu) * dN
-    else:
-        dT = -kt * (dt.dot(l - l0) + tdl - dW)
-    df = dN * n + Nc * dn + dT * t + Tc * dt
-    return ti.Vector([df[0], df[1], dT])
-
-
 @ti.kernel
-def exact_contact_stage(
+def jacobian_response(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
-    kn: ti.types.ndarray(), kt: ti.types.ndarray(), mu: ti.types.ndarray(),
     dEdir: ti.types.ndarray(), use_dE: ti.i32,
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_own: ti.types.ndarray(),
-    status: ti.types.ndarray(), N: ti.types.ndarray(), T: ti.types.ndarray(),
-    nvec: ti.types.ndarray(), dist: ti.types.ndarray(), lvec: ti.types.ndarray(),
-    l0vec: ti.types.ndarray(), v: ti.types.ndarray(), qc: ti.types.ndarray(),
+    l0vec: ti.types.ndarray(), kt_J: ti.types.ndarray(), v: ti.types.ndarray(),
+    qc: ti.types.ndarray(),
 ):
-    """Per owner entry the exact response to (dE = dEdir[c] if use_dE, du = v)."""
+    """Per owner entry the exact response q = (df_j, dT) = J (dl, dW) to
+    (dE = dEdir[c] if use_dE, du = v): dl = dE l0 + v_j - v_i, dW = v_i[2] + v_j[2].
+    J is the owner-frame block of :func:`operator_coefficients` (call it first)."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
             for q in range(e_cnt[i]):
                 e = q * e_cnt.shape[0] + i
                 if e_own[e] != 0:
-                    out = ti.Vector([0.0, 0.0, 0.0])
-                    st = status[e]
-                    if st != OPEN:
-                        j = e_j[e]
-                        dl = ti.Vector([v[j][0] - v[i][0], v[j][1] - v[i][1]])
-                        if use_dE != 0:
-                            dl += dEdir[c] @ l0vec[e]
-                        dW = v[i][2] + v[j][2]
-                        out = exact_response(st, N[e], T[e], dist[e], nvec[e], lvec[e],
-                                             l0vec[e], kn[c], kt[c], mu[c], dl, dW)
-                    qc[e] = out
+                    j = e_j[e]
+                    dl = ti.Vector([v[j][0] - v[i][0], v[j][1] - v[i][1]])
+                    if use_dE != 0:
+                        dl += dEdir[c] @ l0vec[e]
+                    qc[e] = kt_J[e] @ ti.Vector([dl[0], dl[1], v[i][2] + v[j][2]])
 
 
 @ti.kernel
@@ -153,7 +125,12 @@ def cell_stress_linear(
 
 @ti.func
 def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu, slip_reg):
-    """3x3 owner-frame block J with (df_j, dT) = J (dl, dW); see exact_response.
+    """3x3 owner-frame block J with (df_j, dT) = J (dl, dW): the exact linearization
+    of the trial step map of one contact,
+
+    dn = t (t.dl)/|l|, dt = -n (t.dl)/|l|, dN = -kn n.dl;
+    stick/bonded: dT = -kt (dt.(l - l0) + t.dl - dW); slip: dT = sign(T) mu dN;
+    df = dN n + N dn + dT t + T dt.
 
     A sliding contact gets an extra tangential spring slip_reg * kt: a disk whose
     contacts all slide has no rotational stiffness in the exact Jacobian (its rate

@@ -419,9 +419,8 @@ def tangent(batch, mask=None) -> np.ndarray:
         b.dEdir.from_numpy(np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)).astype(b.npf))
         zero.fill(0)
         b.set_active(mask)
-        ks.exact_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, b.dEdir, 1, b.e_cnt,
-                               b.e_j, b.e_own, b.status, b.N, b.T, b.nvec, b.dist, b.lvec,
-                               b.l0vec, zero, b.qc)
+        ks.jacobian_response(b.M, b.d_cell, b.active, b.dEdir, 1, b.e_cnt, b.e_j, b.e_own,
+                             b.l0vec, b.kt_J, zero, b.qc)
         ks.gather_apply(b.M, b.d_cell, b.active, b.kn, 0.0, b.e_cnt, b.e_own, b.e_mate, b.qc,
                         zero, rhs)
         kk.lincomb(b.d_cell, b.active, _neg_ones(b), rhs, _zeros(b), rhs, rhs)  # rhs = -gather
@@ -435,9 +434,8 @@ def tangent(batch, mask=None) -> np.ndarray:
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x)
-        ks.exact_contact_stage(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, b.dEdir, 1, b.e_cnt,
-                               b.e_j, b.e_own, b.status, b.N, b.T, b.nvec, b.dist, b.lvec,
-                               b.l0vec, x, b.qc)
+        ks.jacobian_response(b.M, b.d_cell, b.active, b.dEdir, 1, b.e_cnt, b.e_j, b.e_own,
+                             b.l0vec, b.kt_J, x, b.qc)
         ks.cell_stress_linear(b.M, b.d0, b.nd, b.active, b.H0, b.dE, b.dEdir, b.e_cnt, b.e_j,
                               b.e_own, b.status, b.N, b.T, b.nvec, b.lvec, b.l0vec, b.sigma, x,
                               b.qc, b.dsigma)
