@@ -86,7 +86,7 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     batch.set_active(mask)
     _lincomb(batch, zeros, rhs, zeros, rhs, x)  # x = 0
     _lincomb(batch, ones, rhs, zeros, rhs, r)  # r = b
-    bnorm = np.sqrt(_dot(batch, r, r))
+    bnorm = np.where(mask, np.sqrt(np.abs(_dot(batch, r, r))), 0.0)
     kk.precondition(batch.d_cell, batch.active, batch.Minv, r, z)
     _lincomb(batch, ones, z, zeros, z, p)
     rz = _dot(batch, r, z)
@@ -105,7 +105,7 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
         _lincomb(batch, ones, r, -alpha, q, r)
         rr = _dot(batch, r, r, "c")
         iters[act] += 1
-        relres[act] = np.sqrt(rr[act]) / bnorm[act]
+        relres[act] = np.sqrt(np.abs(rr[act])) / bnorm[act]
         done = act & ((relres <= rtol) | (pq <= 0))
         conv |= act & (relres <= rtol)
         act = act & ~done
@@ -141,7 +141,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     _lincomb(b, ones, rhs, zeros, rhs, rhat)
     _lincomb(b, zeros, rhs, zeros, rhs, p)
     _lincomb(b, zeros, rhs, zeros, rhs, v)
-    bnorm = np.sqrt(_dot(b, r, r))
+    bnorm = np.where(mask, np.sqrt(np.abs(_dot(b, r, r))), 0.0)
     rho_prev = np.ones(C)
     rho = bnorm**2  # rhat . r with rhat = r
     alpha = np.ones(C)
@@ -166,7 +166,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
         kk.bicg_half_step(b.d0, b.nd, b.active, cs["a"], r, v, phat, s, x, cs["c"])
         ss = cs["c"].to_numpy().astype(np.float64)
         iters[act] += 1
-        relres[act] = np.sqrt(ss[act]) / bnorm[act]
+        relres[act] = np.sqrt(np.abs(ss[act])) / bnorm[act]
         early = act & (relres <= rtol)
         conv |= early
         act2 = act & ~early
@@ -182,7 +182,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
                               cs["d"])
             rr = cs["c"].to_numpy().astype(np.float64)
             rho_prev, rho = rho, cs["d"].to_numpy().astype(np.float64)
-            relres[act2] = np.sqrt(rr[act2]) / bnorm[act2]
+            relres[act2] = np.sqrt(np.abs(rr[act2])) / bnorm[act2]
             ok = act2 & (relres <= rtol)
             conv |= ok
             breakdown = act2 & ((rho == 0) | (omega == 0))

@@ -321,9 +321,8 @@ def equilibrate(batch, mask=None) -> StepReport:
         act = act & ~done & ~bad
         if it >= 2 * STALL_WINDOW:
             # no tenfold progress over the last window: no equilibrium nearby
-            h = np.array(history)
-            stalled = act & (np.nanmin(h[-STALL_WINDOW:], axis=0)
-                             > 0.1 * np.nanmin(h[:-STALL_WINDOW], axis=0))
+            h = np.where(np.isnan(np.array(history)), np.inf, np.array(history))
+            stalled = act & (h[-STALL_WINDOW:].min(axis=0) > 0.1 * h[:-STALL_WINDOW].min(axis=0))
             if stalled.any():
                 b.err_np[stalled] |= kn_.ERR_STALLED
                 act = act & ~stalled

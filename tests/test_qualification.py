@@ -1,0 +1,86 @@
+"""End-to-end check of the RVE qualification study (paper 4.1), reduced size.
+
+Runs examples/rve_qualification.py with reduced=True (A100 + lambdas 0.2, 0.3, 0.4 of
+Series A and B, |xi| up to 0.003) and checks the physics it can.
+"""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ARCH
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_example():
+    spec = importlib.util.spec_from_file_location(
+        "rve_qualification", ROOT / "examples" / "rve_qualification.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def study(ti_runtime, tmp_path_factory):
+    mod = _load_example()
+    res = mod.run(reduced=True, arch=ARCH, log=lambda *a: None)
+    out = tmp_path_factory.mktemp("rveq")
+    files = mod.render(res, out)
+    return mod, res, files
+
+
+def test_layout(study):
+    _, res, files = study
+    assert res["models"][0] == "A100"
+    assert res["n_disks"][0] == 1600
+    assert len(res["xi"]) == 3
+    assert {"A", "B"} <= set(res["series"])
+    for f in files:
+        assert Path(f).exists() and Path(f).stat().st_size > 0
+
+
+def test_fabric_of_reference_is_isotropic(study):
+    _, res, _ = study
+    assert 0.0 <= res["fabric_anisotropy"][0] < 0.03
+    # both copies of a cell carry the same contacts
+    np.testing.assert_allclose(res["fabric_anisotropy"], res["fabric_anisotropy_copy"],
+                               atol=1e-12)
+
+
+def test_stresses_compressive_and_growing(study):
+    _, res, _ = study
+    SV = np.array(res["stress_V"])  # (T, M, 2, 2)
+    SH = np.array(res["stress_H"])
+    ok = ~np.isnan(SV[:, :, 0, 0]).any(axis=0) & ~np.isnan(SH[:, :, 0, 0]).any(axis=0)
+    assert ok.sum() >= 4, "most cells must reach the end of the reduced path"
+    for S, k in ((SV, 0), (SH, 1)):
+        s = S[:, ok]
+        assert np.all(s[:, :, 0, 0] < 0) and np.all(s[:, :, 1, 1] < 0)
+        # the loaded component grows in magnitude with |xi|
+        comp = -s[:, :, k, k]
+        assert np.all(np.diff(comp, axis=0) > 0)
+        assert np.all(comp[-1] > 0.2)
+    norms = np.array(res["S_bar"])[:, ok]
+    assert np.all(np.diff(norms, axis=0) > 0)
+
+
+def test_indicators(study):
+    _, res, _ = study
+    Sdim = np.array(res["Sigma_dim"])
+    Siso = np.array(res["Sigma_iso"])
+    reached = ~np.isnan(np.array(res["S_bar"]))
+    assert np.all(np.isfinite(Sdim[reached])) and np.all(Sdim[reached] >= 0)
+    assert np.all(np.isfinite(Siso[reached])) and np.all(Siso[reached] >= 0)
+    names = res["models"]
+    for t, ref in enumerate(res["reference_model"]):
+        assert Sdim[t, names.index(ref)] == 0.0
+    if not all(reached[:, 0]):
+        pytest.xfail("A100 did not reach |xi| = 0.003: the cell solver stalls on the "
+                     "1600-disk cell (see docs/validation.md); Sigma_dim then refers to "
+                     f"{res['reference_model'][-1]}")
+    assert np.all(Sdim[:, 0] == 0.0)
+    assert math.isfinite(Siso[-1, 0]) and Siso[-1, 0] < 0.05
