@@ -14,6 +14,7 @@ import sys
 COMMANDS = {
     "rve": "taichi_gem.cmd_rve",
     "pack": "taichi_gem.cmd_pack",
+    "run": "taichi_gem.cmd_run",
 }
 
 

@@ -16,7 +16,7 @@ See ``docs/fe2.md``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -50,6 +50,8 @@ __all__ = [
     "CoupledError",
     "StressTraction",
     "StepRecord",
+    "step_record",
+    "force_floor",
     "make_cells",
     "initial_imbalance",
     "equilibrate_initial",
@@ -90,6 +92,11 @@ class CellStats:
         Largest cell equilibrium iteration count of the last trial.
     failures : int
         Trials that raised :class:`~macro.MaterialFailure`.
+    last_failure : str
+        Message of the last failure ('' if none).
+    tangent_warnings : int
+        Trials in which some cell's tangent solve stopped short of its tolerance (the
+        tangent is then approximate: Newton slows down but the residual stays exact).
     """
 
     trials: int = 0
@@ -97,6 +104,8 @@ class CellStats:
     tangent_s: float = 0.0
     max_iterations: int = 0
     failures: int = 0
+    last_failure: str = ""
+    tangent_warnings: int = 0
 
     @property
     def cell_s(self) -> float:
@@ -190,14 +199,19 @@ class CellMaterial:
         self.stats.max_iterations = int(np.max(rep.iterations, initial=0))
         if not rep.all_converged:
             self.stats.failures += 1
-            raise MaterialFailure(self._failure_message(rep, E_step))
+            self.stats.last_failure = self._failure_message(rep, E_step)
+            raise MaterialFailure(self.stats.last_failure)
         stress = b.stress_voigt()
         tangent = b.tangent()
         self.stats.tangent_s += time.perf_counter() - t1
+        if np.any(b.err_np & ERR_KRYLOV):
+            self.stats.tangent_warnings += 1
         if not (np.all(np.isfinite(stress)) and np.all(np.isfinite(tangent))):
-            gp = int(np.flatnonzero(~np.isfinite(stress).all(1) | ~np.isfinite(tangent).all((1, 2)))[0])
+            bad = ~np.isfinite(stress).all(1) | ~np.isfinite(tangent).all((1, 2))
+            gp = int(np.flatnonzero(bad)[0])
             self.stats.failures += 1
-            raise MaterialFailure(f"non-finite stress or tangent at {gauss_label(gp)}")
+            self.stats.last_failure = f"non-finite stress or tangent at {gauss_label(gp)}"
+            raise MaterialFailure(self.stats.last_failure)
         self._trial_stress = stress
         return stress, tangent
 
@@ -432,18 +446,12 @@ def equilibrate_initial(mesh, material, loading: Callable[[float], Loads], *,
         material.revert()
         raise CoupledError(f"step 0 (initial equilibrium) did not converge: {result.message}")
     material.commit()
-    return result.state, replace_factor(result, 0.0), rel
-
-
-def replace_factor(result: StepResult, lam: float) -> StepResult:
-    from dataclasses import replace
-
-    return replace(result, load_factor=lam)
+    return result.state, replace(result, load_factor=0.0), rel
 
 
 def advance(mesh, material, loading: Callable[[float], Loads], state: State, start: float,
             target: float, *, quad: Quadrature | None = None, max_bisections: int = 6,
-            grow: float = 2.0, on_substep=None, **newton):
+            grow: float = 2.0, on_substep=None, step: int | None = None, **newton):
     """One load step ``start -> target`` with automatic bisection (``macro.solve_path``).
 
     Parameters
@@ -452,13 +460,16 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
         Floor of the sub-step: ``|target - start| / 2**max_bisections``.
     on_substep : callable, optional
         ``on_substep(load_factor, StepResult)`` after every committed sub-step.
+    step : int, optional
+        Load step number, for the error message.
     **newton
         ``rtol``, ``utol``, ``atol``, ``uatol``, ``max_iter``, ``thickness``.
 
     Returns
     -------
     PathResult
-        ``results[0]`` is the final sub-step; ``state`` the committed state at ``target``.
+        ``results[-1]`` is the final sub-step; ``substeps`` every committed sub-step;
+        ``state`` the committed state at ``target``.
 
     Raises
     ------
@@ -475,19 +486,25 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
                           start=float(start), min_step=floor, grow=grow, callback=on_substep,
                           quad=quad, **newton)
     except RuntimeError as exc:
-        raise CoupledError(str(exc).replace("load step 1 ", "load step ", 1)) from None
+        msg = str(exc)
+        at = msg.find("failed at")
+        where = f"load step {step} " if step is not None else "load step "
+        raise CoupledError(f"{where}({float(start):.6g} -> {float(target):.6g}) "
+                           f"{msg[at:] if at >= 0 else msg}") from None
 
 
 def run_path(mesh, material, loading: Callable[[float], Loads], factors: Sequence[float], *,
              state: State | None = None, first_step: int = 1, start: float = 0.0,
              quad: Quadrature | None = None, max_bisections: int = 6, grow: float = 2.0,
-             on_step=None, **newton) -> tuple[State, list[StepRecord]]:
+             imbalance_tol: float = 0.05, on_step=None,
+             **newton) -> tuple[State, list[StepRecord]]:
     """Walk load factors ``factors[first_step:]``, one :func:`advance` per entry.
 
     ``factors[0]`` is the initial state's load factor; ``state`` (default: step 0 by
     :func:`equilibrate_initial`) is the committed state at ``factors[first_step - 1]`` (or
     ``start``). ``on_step(record, result, state)`` is called after every committed load
-    step (write output, checkpoints, progress).
+    step (write output, checkpoints, progress). ``imbalance_tol`` is passed to
+    :func:`equilibrate_initial`, the other keywords to :func:`advance`.
 
     Returns
     -------
@@ -502,9 +519,10 @@ def run_path(mesh, material, loading: Callable[[float], Loads], factors: Sequenc
     if state is None:
         t0 = time.perf_counter()
         c0 = _cell_time(material)
-        state, res0, _ = equilibrate_initial(mesh, material, loading, quad=quad, **newton)
-        rec = _record(0, 0.0, [res0], 0, material, time.perf_counter() - t0,
-                      _cell_time(material) - c0)
+        state, res0, _ = equilibrate_initial(mesh, material, loading, quad=quad,
+                                             imbalance_tol=imbalance_tol, **newton)
+        rec = step_record(0, 0.0, [res0], 0, material, time.perf_counter() - t0,
+                          _cell_time(material) - c0)
         records.append(rec)
         if on_step is not None:
             on_step(rec, res0, state)
@@ -516,11 +534,11 @@ def run_path(mesh, material, loading: Callable[[float], Loads], factors: Sequenc
         c0 = _cell_time(material)
         subs = []
         pr = advance(mesh, material, loading, state, lam, factors[k], quad=quad,
-                     max_bisections=max_bisections, grow=grow,
+                     max_bisections=max_bisections, grow=grow, step=k,
                      on_substep=lambda f, r: subs.append(r), **newton)
         state, lam = pr.state, float(factors[k])
-        rec = _record(k, lam, subs, pr.bisections, material, time.perf_counter() - t0,
-                      _cell_time(material) - c0)
+        rec = step_record(k, lam, subs, pr.bisections, material, time.perf_counter() - t0,
+                          _cell_time(material) - c0)
         records.append(rec)
         if on_step is not None:
             on_step(rec, pr.results[-1], state)
@@ -556,7 +574,8 @@ def _cell_time(material) -> float:
     return stats.cell_s if stats is not None else 0.0
 
 
-def _record(k, lam, subs, bisections, material, wall, cell) -> StepRecord:
+def step_record(k, lam, subs, bisections, material, wall, cell) -> StepRecord:
+    """A :class:`StepRecord` from the committed sub-step results ``subs`` of load step k."""
     last = subs[-1]
     stats = getattr(material, "stats", None)
     return StepRecord(

@@ -1,0 +1,355 @@
+"""Run a two-scale (FE2) scene: macro FEM with one granular cell per Gauss point.
+
+``taichi-gem run SCENE.toml [--out DIR] [--resume] [--stop-after N]`` writes into DIR
+(default ``out/<scene name>``): ``fields.pvd`` and ``gauss.pvd`` time series for ParaView,
+``load_displacement.csv``, ``reactions.csv``, ``convergence.csv``, ``checkpoint.npz``,
+``run.json`` and a copy of the scene. ``--resume`` continues from the checkpoint to the same
+result as an uninterrupted run. See ``docs/fe2.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+LOAD_COLUMNS = ("step", "load_factor")
+CONV_COLUMNS = ("step", "load_factor", "substeps", "bisections", "newton_iterations",
+                "residual_N", "reference_N", "cell_iterations", "wall_s", "cell_s")
+REACTION_COLUMNS = ("step", "load_factor", "node", "x_mm", "y_mm", "Rx_N", "Ry_N")
+
+
+def add_arguments(p):
+    p.add_argument("scene", help="scene TOML file (keys in docs/fe2.md)")
+    p.add_argument("--out", help="output folder (default out/<scene name>)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/checkpoint.npz (the scene's mesh, cells, loads and "
+                        "path must be unchanged)")
+    p.add_argument("--stop-after", type=int, metavar="N",
+                   help="stop (with a checkpoint) after N load steps of this invocation")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (default: one tqdm line, updated per step)")
+
+
+# --------------------------------------------------------------------------- problem
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """A scene made concrete: mesh, quadrature, cells, and the loading function."""
+
+    scene: object
+    mesh: object
+    quad: object
+    material: object
+    loading: Callable
+    sets: tuple  # node-set names reported in load_displacement.csv
+    factors: tuple
+
+
+def _packing(spec):
+    from taichi_gem.generate import default_packing_path
+    from taichi_gem.packing import hexagonal_packing, read_packing
+
+    if spec.packing == "default":
+        return read_packing(default_packing_path())
+    if spec.packing == "hexagonal":
+        return hexagonal_packing(spec.hex_nx, spec.hex_ny, spec.hex_radius_mm)
+    return read_packing(spec.path, cell=spec.cell_mm)
+
+
+def build_problem(scene) -> Problem:
+    """Mesh, cells (prepared: equilibrated, bonded) and loads of a scene.
+
+    Raises
+    ------
+    ValueError
+        A set name the mesh lacks, a bad mesh or packing file (one line).
+    """
+    from macro import Dirichlet, Loads, Pressure, Traction, quadrature, read_mesh, rectangle
+    from taichi_gem.fe2 import StressTraction, make_cells
+    from taichi_gem.params import ContactParams, SolverSettings
+
+    src, ms, cs = scene.source, scene.mesh, scene.cells
+    if ms.kind == "rectangle":
+        mesh = rectangle(ms.width_mm, ms.height_mm, ms.nx, ms.ny, origin=ms.origin_mm)
+    else:
+        mesh = read_mesh(ms.file)
+    for i, bc in enumerate(scene.displacements):
+        if bc.set not in mesh.node_sets:
+            raise ValueError(f"{src}: [[displacement]] #{i + 1} set = {bc.set!r}: the mesh has "
+                             f"no node set of that name (it has {sorted(mesh.node_sets)})")
+    for ld in scene.loads:
+        if ld.set not in mesh.edge_sets:
+            n = [x for x in scene.loads if x.kind == ld.kind].index(ld) + 1
+            raise ValueError(f"{src}: [[{ld.kind}]] #{n} set = {ld.set!r}: the mesh has no "
+                             f"edge set of that name (it has {sorted(mesh.edge_sets)})")
+    quad = quadrature(mesh)
+    params = ContactParams(kn=cs.kn_N_per_mm, kt=cs.kt_N_per_mm, phi_deg=cs.phi_deg,
+                           cn=cs.cn_MPa, ct=cs.ct_MPa)
+    settings = SolverSettings(tol_eq=cs.tol_eq, max_newton=cs.max_newton)
+    material = make_cells(_packing(cs), mesh.n_gp, params, settings, bonds=cs.bonds,
+                          bond_spread=cs.bond_spread, seed=cs.seed)
+    sigma0 = material.stress0.mean(axis=0)
+
+    def loading(lam: float):
+        lam = float(lam)
+        dirichlet = [Dirichlet(bc.set, bc.component, lam * bc.value_mm)
+                     for bc in scene.displacements]
+        forces = []
+        for ld in scene.loads:
+            f = 1.0 if ld.follow == "constant" else lam
+            if ld.kind == "pressure":
+                forces.append(Pressure(ld.set, f * ld.p_MPa))
+            elif ld.kind == "traction":
+                forces.append(Traction(ld.set, f * np.asarray(ld.t_MPa)))
+            else:
+                forces.append(StressTraction(ld.set, sigma0))
+        return Loads(tuple(dirichlet), tuple(forces))
+
+    names = []
+    for s in [bc.set for bc in scene.displacements] + [ld.set for ld in scene.loads]:
+        if s not in names:
+            names.append(s)
+    return Problem(scene, mesh, quad, material, loading, tuple(names), scene.path.factors)
+
+
+# --------------------------------------------------------------------------- histories
+def load_columns(sets) -> tuple:
+    cols = list(LOAD_COLUMNS)
+    for s in sets:
+        cols += [f"{s}_ux_mm", f"{s}_uy_mm", f"{s}_Rx_N", f"{s}_Ry_N"]
+    return tuple(cols)
+
+
+def _load_row(problem, step, lam, u, reactions):
+    row = [int(step), float(lam)]
+    U = u.reshape(-1, 2)
+    R = reactions.reshape(-1, 2)
+    for s in problem.sets:
+        nodes = problem.mesh.nodes_of(s)
+        row += [float(U[nodes, 0].mean()), float(U[nodes, 1].mean()),
+                float(R[nodes, 0].sum()), float(R[nodes, 1].sum())]
+    return row
+
+
+def _reaction_rows(problem, step, lam, reactions):
+    from macro import constrained_dofs
+
+    R = reactions.reshape(-1, 2)
+    dofs, _ = constrained_dofs(problem.mesh, problem.loading(lam).dirichlet)
+    nodes = np.unique(dofs // 2)
+    x = problem.mesh.nodes
+    return [[int(step), float(lam), int(a), float(x[a, 0]), float(x[a, 1]), float(R[a, 0]),
+             float(R[a, 1])] for a in nodes]
+
+
+@dataclass
+class History:
+    """Rows of the three CSV files and the steps written to the time series."""
+
+    load: list
+    conv: list
+    react: list
+    written: list
+
+    def arrays(self) -> dict:
+        def arr(rows, width):
+            return np.array(rows, dtype=np.float64).reshape(-1, width)
+
+        return {"load": arr(self.load, len(self.load[0]) if self.load else 0),
+                "conv": arr(self.conv, len(CONV_COLUMNS)),
+                "react": arr(self.react, len(REACTION_COLUMNS)),
+                "written": np.array(self.written, dtype=np.int64)}
+
+    @classmethod
+    def from_arrays(cls, d: dict) -> "History":
+        def rows(a, ints):
+            out = []
+            for r in np.asarray(a):
+                out.append([int(v) if i in ints else float(v) for i, v in enumerate(r)])
+            return out
+
+        return cls(rows(d["load"], {0}), rows(d["conv"], {0, 2, 3, 4, 7}),
+                   rows(d["react"], {0, 2}), [int(s) for s in d["written"]])
+
+
+def _write_histories(out: Path, problem, hist: History) -> None:
+    from taichi_gem.output import write_csv
+
+    write_csv(out / "load_displacement.csv", load_columns(problem.sets), hist.load)
+    write_csv(out / "convergence.csv", CONV_COLUMNS, hist.conv)
+    write_csv(out / "reactions.csv", REACTION_COLUMNS, hist.react)
+
+
+# --------------------------------------------------------------------------- the run
+@dataclass(frozen=True)
+class RunSummary:
+    """What :func:`run_scene` did: status is ``finished``, ``stopped`` or ``failed``."""
+
+    status: str
+    steps_done: int
+    last_step: int
+    load_factor: float
+    message: str
+    out: Path
+
+
+def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None,
+              progress: bool | None = None, runtime=None) -> RunSummary:
+    """Run (or resume) a scene into the folder ``out`` (see the module docstring).
+
+    Parameters
+    ----------
+    scene : Scene
+    out : path
+    resume : bool
+        Continue from ``out/checkpoint.npz``.
+    stop_after : int, optional
+        Stop after this many load steps, with a checkpoint.
+    progress : bool or None
+        tqdm bar on stderr; None: only when stderr is a terminal.
+    runtime : taichi_gem.backend.Runtime, optional
+        Recorded in ``run.json`` and the checkpoint.
+
+    Returns
+    -------
+    RunSummary
+        A coupled step that fails at the bisection floor gives status ``failed`` with the
+        one-line reason (the last checkpoint is kept).
+    """
+    from tqdm import tqdm
+
+    from taichi_gem.checkpoint import load_checkpoint, save_checkpoint
+    from taichi_gem.fe2 import CoupledError, advance, equilibrate_initial, step_record
+    from taichi_gem.output import SeriesWriter
+
+    out = Path(out)
+    sv, rs = scene.solver, scene.run
+    newton = dict(rtol=sv.rtol, utol=sv.utol, max_iter=sv.max_iter)
+    ckpt_path = out / "checkpoint.npz"
+    if resume:
+        ck = load_checkpoint(ckpt_path)  # before the (slow) cell preparation
+        if ck.meta.get("fingerprint") != scene.fingerprint:
+            raise ValueError(f"{ckpt_path}: the checkpoint belongs to another scene (its mesh, "
+                             "cells, loads or path differ); run without --resume")
+    problem = build_problem(scene)
+    mesh, quad, material, loading = problem.mesh, problem.quad, problem.material, problem.loading
+    factors = problem.factors
+    out.mkdir(parents=True, exist_ok=True)
+    writer = SeriesWriter(out, mesh, quad, gauss=rs.gauss_output)
+    info = {"scene": str(Path(scene.source).resolve()), "fingerprint": scene.fingerprint,
+            "n_gp": int(mesh.n_gp), "n_disks": int(material.batch.n),
+            "load_steps": len(factors) - 1}
+    if runtime is not None:
+        info.update(arch=runtime.arch, resolved_arch=runtime.resolved_arch,
+                    precision=runtime.precision)
+
+    def commit_outputs(k, lam, result, state, rec, hist):
+        hist.load.append(_load_row(problem, k, lam, state.u, result.reactions))
+        hist.react.extend(_reaction_rows(problem, k, lam, result.reactions))
+        hist.conv.append([rec.step, rec.load_factor, rec.substeps, rec.bisections,
+                          rec.iterations, rec.residual, rec.reference, rec.cell_iterations,
+                          rec.wall_s, rec.cell_s])
+        last = k == len(factors) - 1
+        if k % rs.output_every == 0 or last:
+            counts = material.batch.contact_counts()
+            writer.write(k, state.u, state.strain, state.stress,
+                         {"contacts": counts[:, 0], "sliding": counts[:, 1],
+                          "broken_bonds": counts[:, 2]})
+            hist.written = list(writer.steps)
+        _write_histories(out, problem, hist)
+
+    def checkpoint(k, lam, state, hist):
+        save_checkpoint(ckpt_path, step=k, load_factor=lam, state=state,
+                        cells=material.state_dict(), history=hist.arrays(), meta=info)
+
+    def status(st, k, lam, msg=""):
+        doc = dict(info, status=st, last_step=int(k), load_factor=float(lam), message=msg,
+                   updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        (out / "run.json").write_text(json.dumps(doc, indent=2) + "\n")
+
+    if resume:
+        material.load_state(ck.cells)
+        state, k0, lam = ck.state, ck.step, ck.load_factor
+        hist = History.from_arrays(ck.history)
+        writer.restore(hist.written)
+        _write_histories(out, problem, hist)
+    else:
+        src = Path(scene.source)
+        if src.is_file() and src.resolve() != (out / "scene.toml").resolve():
+            shutil.copyfile(src, out / "scene.toml")
+        hist = History([], [], [], [])
+        t0 = time.perf_counter()
+        state, res0, _ = equilibrate_initial(mesh, material, loading, quad=quad,
+                                             imbalance_tol=sv.initial_imbalance, **newton)
+        rec = step_record(0, 0.0, [res0], 0, material, time.perf_counter() - t0,
+                          material.stats.cell_s)
+        commit_outputs(0, 0.0, res0, state, rec, hist)
+        checkpoint(0, 0.0, state, hist)
+        k0, lam = 0, 0.0
+    status("running", k0, lam)
+    n_total = len(factors) - 1
+    bar = tqdm(total=n_total, initial=k0, desc=rs.title or Path(scene.source).stem,
+               unit="step", file=sys.stderr, disable=(not sys.stderr.isatty()) if progress is None
+               else not progress, dynamic_ncols=True)
+    done, k = 0, k0
+    try:
+        for k in range(k0 + 1, n_total + 1):
+            t0 = time.perf_counter()
+            c0 = material.stats.cell_s
+            subs = []
+            try:
+                pr = advance(mesh, material, loading, state, lam, factors[k], quad=quad,
+                             max_bisections=sv.max_bisections, grow=sv.grow, step=k,
+                             on_substep=lambda f, r: subs.append(r), **newton)
+            except CoupledError as exc:
+                status("failed", k - 1, lam, str(exc))
+                return RunSummary("failed", done, k - 1, lam, str(exc), out)
+            state, lam = pr.state, float(factors[k])
+            rec = step_record(k, lam, subs, pr.bisections, material,
+                              time.perf_counter() - t0, material.stats.cell_s - c0)
+            commit_outputs(k, lam, pr.results[-1], state, rec, hist)
+            done += 1
+            stop = stop_after is not None and done >= stop_after
+            if k % rs.checkpoint_every == 0 or k == n_total or stop:
+                checkpoint(k, lam, state, hist)
+            bar.set_postfix_str(f"step {k} lambda={lam:.4g} newton={rec.iterations} "
+                                f"|R|={rec.residual:.2e}N sub={rec.substeps} "
+                                f"cells={rec.cell_s:.1f}s", refresh=False)
+            bar.update(1)
+            if stop and k < n_total:
+                msg = f"stopped after {done} load steps at step {k}; continue with --resume"
+                status("stopped", k, lam, msg)
+                return RunSummary("stopped", done, k, lam, msg, out)
+    finally:
+        bar.close()
+    status("finished", n_total, lam)
+    return RunSummary("finished", done, n_total, lam, "", out)
+
+
+def run(args) -> int:
+    import taichi_gem
+    from taichi_gem.scene import load_scene
+
+    scene = load_scene(args.scene)
+    if args.stop_after is not None and args.stop_after < 1:
+        raise ValueError(f"--stop-after must be >= 1, got {args.stop_after}")
+    out = Path(args.out) if args.out else Path("out") / Path(args.scene).stem
+    rt = taichi_gem.init(arch=args.arch, precision=args.precision)
+    summary = run_scene(scene, out, resume=args.resume, stop_after=args.stop_after,
+                        progress=not args.no_progress, runtime=rt)
+    head = (f"run: {Path(args.scene).name}: arch={rt.resolved_arch} precision={rt.precision}; ")
+    if summary.status == "failed":
+        print(f"taichi-gem run: error: {summary.message}", file=sys.stderr)
+        return 1
+    if summary.status == "stopped":
+        print(head + summary.message + f"; wrote {out}")
+        return 0
+    print(head + f"{summary.steps_done} load steps to load factor {summary.load_factor:.6g}; "
+          f"wrote {out}")
+    return 0

@@ -1,0 +1,236 @@
+"""Scenes, output, checkpoints and the ``taichi-gem run`` command (taichi_gem.scene,
+taichi_gem.output, taichi_gem.checkpoint, taichi_gem.cmd_run)."""
+
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from taichi_gem.cli import main
+from taichi_gem.scene import load_scene, parse_scene
+
+TINY = """
+[run]
+title = "tiny"
+
+[mesh]
+kind = "rectangle"
+width_mm = 1.0
+height_mm = 2.0
+nx = 1
+ny = 2
+
+[cells]
+packing = "hexagonal"
+hex_nx = 4
+hex_ny = 4
+kn_N_per_mm = 50.0
+kt_N_per_mm = 35.0
+cn_MPa = 1.0
+ct_MPa = 1.0
+bonds = "initial"
+
+[solver]
+rtol = 1e-9
+
+[path]
+waypoints = [1.0, 0.0]
+steps = [2, 2]
+
+[[displacement]]
+set = "bottom"
+component = "x"
+
+[[displacement]]
+set = "bottom"
+component = "y"
+
+[[traction]]
+set = "top"
+t_MPa = [0.001, -0.002]
+follow = "path"
+"""
+
+
+def scene_file(tmp_path, text=TINY, name="tiny.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def read_csv(path):
+    lines = path.read_text().strip().splitlines()
+    return lines[0].split(","), np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
+
+
+# ------------------------------------------------------------------ scenes
+def test_scene_parses_with_defaults_and_path_factors(tmp_path):
+    s = load_scene(scene_file(tmp_path))
+    assert s.path.factors == (0.0, 0.5, 1.0, 0.5, 0.0), s.path.factors
+    assert s.cells.phi_deg == 25.0 and s.solver.utol == 1e-9 and s.run.output_every == 1
+    assert s.displacements[1].component == 1 and s.loads[0].t_MPa == (0.001, -0.002)
+    again = load_scene(scene_file(tmp_path, TINY.replace('title = "tiny"', 'title = "other"'),
+                                  "b.toml"))
+    assert again.fingerprint == s.fingerprint, "[run] must not change the fingerprint"
+    moved = load_scene(scene_file(tmp_path, TINY.replace("[2, 2]", "[2, 3]"), "c.toml"))
+    assert moved.fingerprint != s.fingerprint, "the path must change the fingerprint"
+
+
+BAD = [
+    ("kn_N_per_mm = 50.0", "kn_N_per_mm = -5.0",
+     r"tiny.toml: \[cells\] kn_N_per_mm = -5 N/mm: must be > 0"),
+    ("[cells]", "[cells]\nfriction = 0.5", r"\[cells\] friction = 0.5: unknown key"),
+    ("[cells]", "[cells]\nphi_deg = 95.0", r"phi_deg = 95 degrees: must lie in \[0, 90\)"),
+    ("[cells]", "[cells]\ntol_eq = true", r"tol_eq = true .*must be a number"),
+    ("hex_ny = 4", "hex_ny = 3", r"hex_ny = 3 rows: must be an even number"),
+    ('bonds = "initial"', 'bonds = "glued"', r"bonds = 'glued': must be one of"),
+    ("width_mm = 1.0", "width_mm = 0.0", r"\[mesh\] width_mm = 0 mm: must be > 0"),
+    ('component = "x"', 'component = "z"', r"\[\[displacement\]\] #1 component = 'z'"),
+    ("steps = [2, 2]", "steps = [2, 0]", r"\[path\] steps = \[2, 0\] load steps: every segment"),
+    ("steps = [2, 2]", "steps = [2]", r"needs one entry per waypoint"),
+    ('follow = "path"', "", r"\[\[traction\]\] #1: missing key 'follow'"),
+    ("t_MPa = [0.001, -0.002]", "t_MPa = [0.001]", r"t_MPa = \[0.001\] MPa: must be a list of 2"),
+    ("[solver]", "[solver]\nmax_bisections = -1", r"max_bisections = -1 halvings"),
+    ("[run]", "[runs]", r"unknown table or key 'runs'"),
+    ('packing = "hexagonal"', 'packing = "missing.csv"', r"packing = 'missing.csv'.*no such"),
+]
+
+
+@pytest.mark.parametrize("old,new,pattern", BAD, ids=[b[2][:30] for b in BAD])
+def test_scene_errors_name_file_key_value_and_unit(tmp_path, old, new, pattern):
+    assert old in TINY
+    path = scene_file(tmp_path, TINY.replace(old, new, 1))
+    with pytest.raises(ValueError, match=pattern) as err:
+        load_scene(path)
+    assert "\n" not in str(err.value), str(err.value)
+
+
+def test_scene_without_supports_or_mesh_is_refused():
+    data = tomllib.loads(TINY)
+    no_mesh = {k: v for k, v in data.items() if k != "mesh"}
+    with pytest.raises(ValueError, match=r"s.toml: missing table \[mesh\]"):
+        parse_scene(no_mesh, "s.toml")
+    free = {k: v for k, v in data.items() if k != "displacement"}
+    with pytest.raises(ValueError, match="no \\[\\[displacement\\]\\] condition"):
+        parse_scene(free, "s.toml")
+
+
+def test_io_modules_do_not_load_taichi():
+    code = ("import sys, taichi_gem.scene, taichi_gem.output, taichi_gem.checkpoint; "
+            "bad = [m for m in ('taichi', 'pyvista', 'meshio') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, f"loaded {r.stdout.strip()} {r.stderr[-300:]}"
+
+
+# ------------------------------------------------------------------ output helpers
+def test_nodal_projection_is_exact_for_bilinear_fields_and_fields_are_right():
+    import dataclasses
+
+    from macro import quadrature, rectangle
+    from taichi_gem.output import gauss_fields, project_to_nodes
+
+    m = rectangle(3.0, 2.0, 3, 2)
+    nodes = np.array(m.nodes)
+    nodes[5] += [0.1, -0.05]
+    m = dataclasses.replace(m, nodes=nodes)
+    q = quadrature(m)
+    # a field bilinear in each element's reference coordinates: the nodal values themselves
+    nodal = np.column_stack([m.nodes[:, 0] ** 2, m.nodes[:, 0] * m.nodes[:, 1]])
+    gp = np.einsum("ga,mak->mgk", q.N, nodal[m.elements]).reshape(-1, 2)
+    back = project_to_nodes(m.elements, m.n_nodes, q.N, gp)
+    assert np.abs(back - nodal).max() < 1e-12, np.abs(back - nodal).max()
+    f = gauss_fields(np.array([[2e-3, -1e-3, 1e-3]]), np.array([[-0.3, -0.1, 0.05]]))
+    assert f["eps_vol"][0] == pytest.approx(1e-3)
+    assert f["dev_strain"][0] == pytest.approx(np.sqrt(2 * 1.5e-3**2 + 2 * 0.5e-3**2))
+    assert f["dev_stress"][0] == pytest.approx(np.sqrt(2 * 0.1**2 + 2 * 0.05**2))
+    assert f["mean_stress"][0] == pytest.approx(-0.2)
+
+
+def test_checkpoint_write_is_atomic_and_bad_files_are_clear(tmp_path):
+    from macro import State
+    from taichi_gem.checkpoint import load_checkpoint, save_checkpoint
+
+    st = State(np.arange(4.0), np.ones((4, 3)), -np.ones((4, 3)), np.zeros((4, 3, 3)))
+    save_checkpoint(tmp_path / "c.npz", step=3, load_factor=0.25, state=st,
+                    cells={"s": np.ones((2, 2))}, history={"load": np.zeros((4, 2))},
+                    meta={"fingerprint": "abc"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"], "no temporary left"
+    ck = load_checkpoint(tmp_path / "c.npz")
+    assert (ck.step, ck.load_factor, ck.meta["fingerprint"]) == (3, 0.25, "abc")
+    assert np.array_equal(ck.state.u, st.u) and np.array_equal(ck.cells["s"], np.ones((2, 2)))
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz: not a readable checkpoint"):
+        load_checkpoint(tmp_path / "bad.npz")
+    with pytest.raises(ValueError, match="none.npz: no checkpoint"):
+        load_checkpoint(tmp_path / "none.npz")
+
+
+# ------------------------------------------------------------------ the command
+def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, capsys):
+    import meshio
+
+    scene = scene_file(tmp_path)
+    full = tmp_path / "full"
+    assert main(["run", str(scene), "--out", str(full)]) == 0
+    for name in ("fields.pvd", "gauss.pvd", "load_displacement.csv", "reactions.csv",
+                 "convergence.csv", "checkpoint.npz", "run.json", "scene.toml"):
+        assert (full / name).is_file(), f"missing {name}"
+    pvd = (full / "fields.pvd").read_text()
+    assert pvd.count("<DataSet") == 5 and 'file="fields/step_00004.vtu"' in pvd, pvd
+    m = meshio.read(full / "fields" / "step_00002.vtu")
+    for k in ("displacement", "Sigma_nodal", "E_nodal", "eps_vol_nodal", "dev_strain_nodal",
+              "dev_stress_nodal"):
+        assert k in m.point_data, f"{k} not in {list(m.point_data)}"
+    assert "Sigma" in m.cell_data and m.point_data["displacement"].shape == (6, 3)
+    g = meshio.read(full / "gauss" / "step_00002.vtu")
+    assert g.points.shape == (8, 3) and "contacts" in g.point_data, list(g.point_data)
+    head, rows = read_csv(full / "load_displacement.csv")
+    assert head[:2] == ["step", "load_factor"] and rows.shape[0] == 5
+    assert np.allclose(rows[:, 1], [0.0, 0.5, 1.0, 0.5, 0.0])
+    # the supports carry the applied traction (1 mm wide top): R = -t * width
+    Rx, Ry = rows[2, head.index("bottom_Rx_N")], rows[2, head.index("bottom_Ry_N")]
+    assert Rx == pytest.approx(-0.001, rel=1e-8) and Ry == pytest.approx(0.002, rel=1e-8), (Rx, Ry)
+    uy = rows[:, head.index("top_uy_mm")]
+    assert uy[2] < 0 and abs(uy[4]) < 1e-3 * abs(uy[2]), f"top uy along the path {uy}"
+    chead, conv = read_csv(full / "convergence.csv")
+    assert np.all(conv[1:, chead.index("newton_iterations")] >= 1), conv
+    out = capsys.readouterr().out
+    assert "4 load steps" in out and "arch=" in out, out
+
+    part = tmp_path / "part"
+    assert main(["run", str(scene), "--out", str(part), "--stop-after", "2"]) == 0
+    assert "continue with --resume" in capsys.readouterr().out
+    assert main(["run", str(scene), "--out", str(part), "--resume"]) == 0
+    for name in ("load_displacement.csv", "reactions.csv"):
+        a, b = (full / name).read_text(), (part / name).read_text()
+        assert a == b, f"{name} of the resumed run differs:\n{a}\n{b}"
+    assert (part / "fields.pvd").read_text() == pvd
+
+
+def test_run_errors_are_one_line(ti_runtime, tmp_path, capsys):
+    scene = scene_file(tmp_path)
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("taichi-gem run: error:") and "no checkpoint" in err[-1], err
+    bad = scene_file(tmp_path, TINY.replace('set = "top"', 'set = "lid"'), "bad.toml")
+    assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "[[traction]] #1 set = 'lid'" in err and "no edge set" in err, err
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--stop-after", "1"]) == 0
+    other = scene_file(tmp_path, TINY.replace("[2, 2]", "[3, 2]"), "tiny.toml")
+    assert main(["run", str(other), "--out", str(tmp_path / "o"), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "belongs to another scene" in err, err
+
+
+def test_example_scenes_are_valid():
+    from pathlib import Path
+
+    examples = sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.toml"))
+    assert len(examples) >= 2, examples
+    for path in examples:
+        s = load_scene(path)
+        assert len(s.path.factors) >= 3 and s.displacements, path
