@@ -38,7 +38,6 @@ def assemble_ks(n_disks, i, j, status, N, nvec, dist, kn, kt, reg=0.0) -> sp.csr
     reg : float
         reg * kn is added on the diagonal.
     """
-    m = len(i)
     keep = status != OPEN
     i, j, status, N, nvec, dist = i[keep], j[keep], status[keep], N[keep], nvec[keep], dist[keep]
     m = len(i)
@@ -76,7 +75,6 @@ def direct_increment(K, rhs) -> np.ndarray:
 def cell_ks(batch, c, reg=None) -> sp.csr_matrix:
     """K_S of cell c of a batch, assembled from its current trial contacts."""
     con = batch.contacts(c)
-    M = batch.M
     sl = batch.cell_slice(c)
     reg = batch.settings.reg if reg is None else reg
     dist = np.linalg.norm(con["l"], axis=1)

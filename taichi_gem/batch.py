@@ -479,6 +479,3 @@ class CellBatch:
     def cell_slice(self, c) -> slice:
         """Disk index range of cell c."""
         return slice(int(self.d0_np[c]), int(self.d0_np[c] + self.nd_np[c]))
-
-    def kernel_args_entries(self):
-        return (self.e_cnt, self.e_j, self.e_k, self.e_own)

@@ -3,7 +3,6 @@
 
 import taichi as ti
 
-from taichi_gem.contact_law import OPEN
 
 
 @ti.kernel

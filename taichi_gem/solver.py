@@ -382,7 +382,7 @@ def equilibrate(batch, mask=None) -> StepReport:
     b.err_np[failed] |= kn_.ERR_NOT_CONVERGED
     b.err_np |= b.err.to_numpy() & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
     compute_stress(b, mask)
-    return StepReport(conv[mask] if False else conv, iters, kry, resid, b.err_np.copy(),
+    return StepReport(conv, iters, kry, resid, b.err_np.copy(),
                       b.rebuilds - rebuilds0)
 
 
@@ -422,7 +422,7 @@ def tangent(batch, mask=None) -> np.ndarray:
                              b.l0vec, b.kt_J, zero, b.qc)
         ks.gather_apply(b.M, b.d_cell, b.active, b.kn, 0.0, b.e_cnt, b.e_own, b.e_mate, b.qc,
                         zero, rhs)
-        kk.lincomb(b.d_cell, b.active, _neg_ones(b), rhs, _zeros(b), rhs, rhs)  # rhs = -gather
+        kk.lincomb(b.d_cell, b.active, _scal(b, -1.0), rhs, _scal(b, 0.0, "b"), rhs, rhs)  # -gather
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
             ok |= pcg(b, op, rhs, x, sym, st.tangent_rtol, 5 * st.max_krylov).converged
@@ -460,21 +460,3 @@ def _symmetric_cells(b) -> np.ndarray:
     np.logical_or.at(bad, cell, bad_disk | (du > 0))
     step = np.abs(b.dE_np).reshape(b.C, -1).max(axis=1) > 0
     return ~bad & ~step
-
-
-def _ones(b):
-    a = b.cell_scal["a"]
-    a.from_numpy(np.ones(b.C, dtype=b.npf))
-    return a
-
-
-def _neg_ones(b):
-    a = b.cell_scal["a"]
-    a.from_numpy(-np.ones(b.C, dtype=b.npf))
-    return a
-
-
-def _zeros(b):
-    z = b.cell_scal["b"]
-    z.from_numpy(np.zeros(b.C, dtype=b.npf))
-    return z
