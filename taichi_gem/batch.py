@@ -151,6 +151,7 @@ class CellBatch:
         self.theta = _sca(n, f)
         self.du = _vec(n, 3, f)
         self.du_prev = _vec(n, 3, f)
+        self.fire_v = _vec(n, 3, f)  # pseudo-velocity of the relaxation fallback
         self.res = _vec(n, 3, f)
         self.Minv = _mat(n, 3, 3, f)
         self.s_eff = _vec(n, 2, f)
@@ -178,6 +179,8 @@ class CellBatch:
         self.nonfinite = _sca(C, ti.i32)
         self.rnorm = _sca(C, f)
         self.slip_reg = _sca(C, f)
+        self.shift = _sca(C, f)  # pseudo-time diagonal shift of the Newton matrix (x kn)
+        self.shift.fill(0)
         self.drift = _sca(C, f)
         self.sigma = _mat(C, 2, 2, f)
         self.dsigma = _mat(C, 2, 2, f)

@@ -158,7 +158,7 @@ def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu, slip_reg):
 def operator_coefficients(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), kt: ti.types.ndarray(), mu: ti.types.ndarray(),
-    reg: float, slip_factor: float, slip_reg: ti.types.ndarray(),
+    reg: float, shift: ti.types.ndarray(), slip_factor: float, slip_reg: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
     status: ti.types.ndarray(), N: ti.types.ndarray(), T: ti.types.ndarray(),
     nvec: ti.types.ndarray(), dist: ti.types.ndarray(), lvec: ti.types.ndarray(),
@@ -168,11 +168,11 @@ def operator_coefficients(
 ):
     """Per entry, in its disk's frame: K_S coefficients, exact block J_e (with the cell's
     slip spring slip_reg[c] * kt on sliding contacts); and the inverse of each disk's 3x3
-    diagonal block of K_S + reg kn I (block Jacobi)."""
+    diagonal block of K_S + (reg + shift[c]) kn I (block Jacobi)."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
-            B = reg * kn[c] * ti.Matrix.identity(float, 3)
+            B = (reg + shift[c]) * kn[c] * ti.Matrix.identity(float, 3)
             for q in range(e_cnt[i]):
                 e = q * e_cnt.shape[0] + i
                 o = e
@@ -207,16 +207,17 @@ def operator_coefficients(
 @ti.kernel
 def apply_ks(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
-    kn: ti.types.ndarray(), reg: float, e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
+    kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
+    e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
     ks_n: ti.types.ndarray(), ks_k: ti.types.ndarray(),
     v: ti.types.ndarray(), y: ti.types.ndarray(),
 ):
-    """y = K_S v, one pass per disk (gather; no intermediate array)."""
+    """y = (K_S + (reg + shift[c]) kn I) v, one pass per disk (gather)."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
             vi = v[i]
-            acc = reg * kn[c] * vi
+            acc = (reg + shift[c]) * kn[c] * vi
             for q in range(e_cnt[i]):
                 e = q * e_cnt.shape[0] + i
                 vj = v[e_j[e]]
@@ -234,15 +235,16 @@ def apply_ks(
 @ti.kernel
 def apply_kt(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
-    kn: ti.types.ndarray(), reg: float, e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
+    kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
+    e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
     kt_J: ti.types.ndarray(), v: ti.types.ndarray(), y: ti.types.ndarray(),
 ):
-    """y = K_T v (exact Jacobian), one pass per disk."""
+    """y = (K_T + (reg + shift[c]) kn I) v (exact Jacobian, shifted), one pass per disk."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
             vi = v[i]
-            acc = reg * kn[c] * vi
+            acc = (reg + shift[c]) * kn[c] * vi
             for q in range(e_cnt[i]):
                 e = q * e_cnt.shape[0] + i
                 vj = v[e_j[e]]

@@ -30,7 +30,8 @@ class StiffnessOperator:
     """y = K v for the batch's current trial contacts.
 
     kind 'KS': symmetric iteration matrix; kind 'KT': exact Jacobian of the step map.
-    ``reg`` adds reg * kn * v (rattlers, free rotations). The per-entry coefficients
+    ``reg`` adds reg * kn * v (rattlers, free rotations), the batch's per-cell ``shift``
+    adds shift[c] * kn * v (the pseudo-time term of the Newton iteration; zero otherwise). The per-entry coefficients
     must be current: :func:`taichi_gem.solver.prepare_operators` after every contact
     update.
     """
@@ -45,10 +46,11 @@ class StiffnessOperator:
     def apply(self, v, y):
         b = self.b
         if self.kind == "KS":
-            ks.apply_ks(b.M, b.d_cell, b.active, b.kn, self.reg, b.e_cnt, b.e_j, b.ks_n,
-                        b.ks_k, v, y)
+            ks.apply_ks(b.M, b.d_cell, b.active, b.kn, self.reg, b.shift, b.e_cnt, b.e_j,
+                        b.ks_n, b.ks_k, v, y)
         else:
-            ks.apply_kt(b.M, b.d_cell, b.active, b.kn, self.reg, b.e_cnt, b.e_j, b.kt_J, v, y)
+            ks.apply_kt(b.M, b.d_cell, b.active, b.kn, self.reg, b.shift, b.e_cnt, b.e_j,
+                        b.kt_J, v, y)
 
 
 def _dot(batch, a, c, out_key="d"):

@@ -89,18 +89,25 @@ class SolverSettings:
         Diagonal regularisation of the iteration matrix, relative to kn (handles
         rattlers and free rotations; the residual itself is exact).
     slip_factor : float
-        Tangential stiffness of sliding contacts in the symmetric fallback matrix K_S,
-        as a fraction of kt (1 = the elastic predictor of the paper's GEM).
+        Tangential stiffness of sliding contacts in the paper's symmetric spring matrix
+        K_S (the mass of the relaxation fallback, and the PCG/direct-solver checks), as a
+        fraction of kt (1 = the elastic predictor of the paper's GEM).
     newton_slip_reg : float
-        Initial tangential spring added to sliding contacts in the Newton matrix, fraction
-        of kt (keeps disks whose contacts all slide from making K_T singular); grown
-        tenfold (to at most 0.1) for a cell whose Newton direction fails or does not lower
-        its residual, so easy cells keep Newton's fast convergence.
+        Tangential spring added to sliding contacts in the Newton matrix, fraction of kt
+        (keeps disks whose contacts all slide from making K_T singular).
     tangent_slip_reg : float
         The same, in the three condensation solves of the tangent (small: C stays the
         derivative of the step map to about this relative size on sliding contacts).
     line_search : int
         Halvings tried when a Newton step does not lower a cell's residual.
+    ptc_min : float
+        Smallest pseudo-time shift sigma of the Newton matrix K_T + sigma kn I (fraction
+        of kn): the value a cell starts a solve with and returns to near equilibrium.
+    max_relax : int
+        Pseudo-dynamic (FIRE) relaxations a stalled cell gets per solve before it is
+        reported stalled (0 switches the fallback off).
+    relax_steps : int
+        Largest number of pseudo-time steps of one relaxation.
     """
 
     tol_eq: float = 1e-8
@@ -115,16 +122,21 @@ class SolverSettings:
     newton_slip_reg: float = 1e-4
     tangent_slip_reg: float = 1e-6
     line_search: int = 4
+    ptc_min: float = 1e-6
+    max_relax: int = 2
+    relax_steps: int = 2000
 
     def __post_init__(self):
         for name in ("tol_eq", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
-                     "slip_factor", "newton_slip_reg", "tangent_slip_reg"):
+                     "slip_factor", "newton_slip_reg", "tangent_slip_reg", "ptc_min"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"solver setting {name} must be a positive number, got {v!r}")
-        if not (isinstance(self.line_search, int) and self.line_search >= 0):
-            raise ValueError(f"solver setting line_search must be an integer >= 0, got {self.line_search!r}")
-        for name in ("max_newton", "max_krylov"):
+        for name in ("line_search", "max_relax"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise ValueError(f"solver setting {name} must be an integer >= 0, got {v!r}")
+        for name in ("max_newton", "max_krylov", "relax_steps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"solver setting {name} must be a positive integer, got {v!r}")

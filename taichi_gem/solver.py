@@ -4,13 +4,19 @@ The step map (paper 3.3, (III)(i)-(vi)): for a step strain dE from the committed
 find fluctuations du such that every disk satisfies (40). Each outer iteration
 (i) evaluates trial contact forces by the return mapping of the contact law,
 (ii) forms the out-of-balance force of every disk, (iii) stops the cells whose largest
-residual is below ``tol_eq`` times their mean contact force, and (iv) takes a Newton
-step for the others: the exact Jacobian K_T d = residual by batched BiCGSTAB (inexact,
-block-Jacobi preconditioned), quadratic once the contact status settles. A cell whose
-BiCGSTAB fails, or whose residual grows tenfold after a step (the step is undone),
-continues with the symmetric spring matrix K_S by PCG: the paper's GEM iteration, slower
-(linear) but unconditionally stable. The consistent tangent C = dSigma/dE (Voigt, engineering shear) is obtained by
-static condensation with the exact Jacobian of the step map: three batched solves.
+residual is below ``tol_eq`` times their mean contact force, and (iv) takes a
+pseudo-transient Newton step for the others: (K_T + sigma kn I) d = residual by batched
+BiCGSTAB (K_T the exact Jacobian; inexact, block-Jacobi preconditioned), with a
+backtracking line search on the residual 2-norm. A step that does not lower it is undone
+and sigma grows tenfold (a shorter, more dissipative pseudo-time step); one that does
+shrinks sigma by the ratio of the norms (switched evolution relaxation), so the iteration
+becomes Newton's (quadratic) as the cell approaches equilibrium. After four rejections in
+a row a step is taken regardless (escapes a local minimum of the norm that is not an
+equilibrium). A cell that still makes no progress is relaxed by pseudo-dynamics
+(:mod:`taichi_gem.relax`, FIRE) and the Newton iteration resumes.
+
+The consistent tangent C = dSigma/dE (Voigt, engineering shear) is obtained by static
+condensation with the exact Jacobian of the step map: three batched solves.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from taichi_gem import kernels_krylov as kk
 from taichi_gem import kernels_neighbors as kn_
 from taichi_gem import kernels_stiffness as ks
 from taichi_gem.krylov import StiffnessOperator, bicgstab, pcg
+from taichi_gem.relax import relax
 
 VOIGT_UNITS = np.array(
     [[[1.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]], [[0.0, 0.5], [0.5, 0.0]]]
@@ -31,7 +38,9 @@ VOIGT_UNITS = np.array(
 
 
 STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell gives up
-SLIP_REG_MAX = 0.1  # largest slip spring (fraction of kt) the Newton matrix grows to
+PTC_GROW = 10.0  # shift growth after a step that did not lower the residual
+ESCAPE_AFTER = 4  # consecutive rejected steps before one is taken regardless
+PTC_MAX = 1e3  # largest shift (x kn): steps of about residual / (1000 kn)
 
 
 class CellTooSmall(ValueError):
@@ -48,6 +57,7 @@ class StepReport:
     residual: np.ndarray  # largest disk residual / mean contact force
     error: np.ndarray  # error bits (kernels_neighbors.ERR_*)
     rebuilds: int
+    relaxation_steps: np.ndarray | None = None  # pseudo-dynamic (FIRE) steps per cell
 
     @property
     def all_converged(self) -> bool:
@@ -227,20 +237,25 @@ def residual_stats(batch, mask):
             b.nonfinite.to_numpy().astype(bool))
 
 
-def prepare_operators(batch, mask, slip_reg=None) -> None:
+def prepare_operators(batch, mask, slip_reg=None, shift=None) -> None:
     """Per-entry K_S and K_T coefficients and the block-Jacobi inverse (masked cells).
 
     ``slip_reg`` (fraction of kt, scalar or (C,)) is the tangential spring given to
-    sliding contacts in K_T; default ``settings.newton_slip_reg``.
+    sliding contacts in K_T; default ``settings.newton_slip_reg``. ``shift`` (fraction of
+    kn, scalar or (C,); default 0) is the pseudo-time term added to both operators'
+    diagonals and to the preconditioner.
     """
     b = batch
     st = b.settings
     slip_reg = st.newton_slip_reg if slip_reg is None else slip_reg
+    shift = 0.0 if shift is None else shift
     b.slip_reg.from_numpy(np.broadcast_to(np.asarray(slip_reg, dtype=b.npf), (b.C,)).copy())
+    b.shift.from_numpy(np.broadcast_to(np.asarray(shift, dtype=b.npf), (b.C,)).copy())
     b.set_active(mask)
-    ks.operator_coefficients(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, st.reg,
-                             st.slip_factor, b.slip_reg, b.e_cnt, b.e_own, b.e_mate, b.status, b.N, b.T,
-                             b.nvec, b.dist, b.lvec, b.l0vec, b.ks_n, b.ks_k, b.kt_J, b.Minv)
+    ks.operator_coefficients(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, st.reg, b.shift,
+                             st.slip_factor, b.slip_reg, b.e_cnt, b.e_own, b.e_mate, b.status,
+                             b.N, b.T, b.nvec, b.dist, b.lvec, b.l0vec, b.ks_n, b.ks_k,
+                             b.kt_J, b.Minv)
 
 
 def _ratios(b, mask):
@@ -281,6 +296,11 @@ def set_step(batch, dE, mask) -> None:
     b.dE.from_numpy(b.dE_np.astype(b.npf))
 
 
+def _damp(cells, sigma) -> None:
+    """After a failed step: grow the pseudo-time shift (shorter, more dissipative step)."""
+    sigma[cells] = np.minimum(sigma[cells] * PTC_GROW, PTC_MAX)
+
+
 def equilibrate(batch, mask=None) -> StepReport:
     """Iterate the masked cells to equilibrium (40) at their current trial step strain.
 
@@ -301,12 +321,14 @@ def equilibrate(batch, mask=None) -> StepReport:
     if stale.any():
         rebuild_neighbours(b, stale)
     act = mask.copy()
-    op_s = StiffnessOperator(b, "KS", st.reg)
     op_t = StiffnessOperator(b, "KT", st.reg)
-    use_ks = np.zeros(C, dtype=bool)  # this iteration's step by K_S (after a failure)
-    slip_reg = np.full(C, st.newton_slip_reg)  # grown per cell when Newton misbehaves
+    sigma = np.full(C, st.ptc_min)  # pseudo-time shift per cell (x kn)
+    escape = np.zeros(C, dtype=bool)  # accept the next step even if the merit rises
+    rejected = np.zeros(C, dtype=np.int64)  # consecutive rejected steps
+    relaxed = np.zeros(C, dtype=np.int64)  # pseudo-dynamic relaxations so far
+    fire = np.zeros(C, dtype=np.int64)  # their pseudo-time steps
     history = []
-    b.last_history = []  # (residual ratio, K_S-step flag, active) per iteration
+    b.last_history = []  # (residual ratio, shift, active) per iteration
     x = b.work["x"]
     update_contacts(b, act)
     ratio, bad = _ratios(b, act)
@@ -314,7 +336,7 @@ def equilibrate(batch, mask=None) -> StepReport:
         done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + b.force_noise)
         resid[act] = ratio[act]
         history.append(np.where(act, ratio, np.nan))
-        b.last_history.append((ratio.copy(), use_ks.copy(), act.copy()))
+        b.last_history.append((ratio.copy(), sigma.copy(), act.copy()))
         conv |= done
         if np.any(act & bad):
             b.err_np[act & bad] |= kn_.ERR_NONFINITE
@@ -323,39 +345,45 @@ def equilibrate(batch, mask=None) -> StepReport:
             # no tenfold progress over the last window: no equilibrium nearby
             h = np.where(np.isnan(np.array(history)), np.inf, np.array(history))
             stalled = act & (h[-STALL_WINDOW:].min(axis=0) > 0.1 * h[:-STALL_WINDOW].min(axis=0))
+            # first fallback: relax the cell by pseudo-dynamics, then Newton again
+            again = stalled & (relaxed < st.max_relax)
+            if again.any():
+                relaxed[again] += 1
+                target = np.maximum(st.tol_eq, 1e-2 * np.where(np.isfinite(ratio), ratio, 1.0))
+                fire[again] += relax(b, again, target, st.relax_steps)[again]
+                r5, b5 = _ratios(b, again)
+                ratio[again], bad[again] = r5[again], b5[again]
+                sigma[again] = st.ptc_min
+                rejected[again] = 0
+                for h in history:
+                    h[again] = np.nan
+                stalled &= ~again
             if stalled.any():
                 b.err_np[stalled] |= kn_.ERR_STALLED
                 act = act & ~stalled
         if not act.any() or it == st.max_newton:
             break
         iters[act] += 1
-        # Newton direction: exact Jacobian by BiCGSTAB; K_S by PCG where that failed
-        prepare_operators(b, act, slip_reg)
-        ex = act & ~use_ks
-        if ex.any():
-            kr = bicgstab(b, op_t, b.res, x, ex, st.pcg_rtol, st.max_krylov)
-            kry[ex] += kr.iterations[ex]
-            failed_k = ex & ~kr.converged
-            use_ks |= failed_k
-            slip_reg[failed_k] = np.minimum(10 * slip_reg[failed_k], SLIP_REG_MAX)
-        sym = act & use_ks
-        if sym.any():
-            kr = pcg(b, op_s, b.res, x, sym, st.pcg_rtol, st.max_krylov)
-            kry[sym] += kr.iterations[sym]
-        # backtracking line search on the largest disk residual
+        # direction: (K_T + sigma kn I) d = residual, by BiCGSTAB
+        prepare_operators(b, act, st.newton_slip_reg, sigma)
+        kr = bicgstab(b, op_t, b.res, x, act, st.pcg_rtol, st.max_krylov)
+        kry[act] += kr.iterations[act]
+        go = act & kr.converged
+        _damp(act & ~kr.converged, sigma)
+        if not go.any():
+            continue
+        # step with a backtracking line search on the residual 2-norm
         b.du_prev.copy_from(b.du)
-        b.set_active(act)
+        b.set_active(go)
         kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, x, b.du)
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
         merit = b.merit_np.copy()
-        update_contacts(b, act)
-        new, bad_new = _ratios(b, act)
-        trying = act & ~bad_new & (b.merit_np > merit)
-        alpha = 1.0
+        update_contacts(b, go)
+        new, bad_new = _ratios(b, go)
+        trying = go & ~bad_new & (b.merit_np > merit)
         for _ in range(st.line_search):
             if not trying.any():
                 break
-            alpha *= 0.5
             b.set_active(trying)
             # du = du_prev + alpha * step  (step = du - du_prev of the full try)
             kk.lincomb(b.d_cell, b.active, _scal(b, 0.5), b.du, _scal(b, 0.5, "b"),
@@ -365,25 +393,41 @@ def equilibrate(batch, mask=None) -> StepReport:
             new[trying] = r2[trying]
             bad_new[trying] = bad2[trying]
             trying = trying & ~bad2 & (b.merit_np > merit)
-        # a Newton direction that did not lower the merit: one K_S step next; a K_S step
-        # that did not either: back to the Newton direction
-        no_help = act & (b.merit_np > merit)
-        slip_reg[no_help & ~use_ks] = np.minimum(10 * slip_reg[no_help & ~use_ks], SLIP_REG_MAX)
-        use_ks = no_help & ~use_ks
-        ratio[act] = new[act]
-        bad[act] = bad_new[act]
-        stale = lists_stale(b, act)
+        # a step that did not lower the merit is undone and the shift grows (shorter,
+        # more dissipative pseudo-time step); one that did shrinks it (SER)
+        worse = go & (bad_new | ((b.merit_np > merit) & ~escape))
+        if worse.any():
+            b.set_active(worse)
+            kk.lincomb(b.d_cell, b.active, _scal(b, 0.0), b.du, _scal(b, 1.0, "b"),
+                       b.du_prev, b.du)
+            update_contacts(b, worse)
+            r3, b3 = _ratios(b, worse)
+            new[worse], bad_new[worse] = r3[worse], b3[worse]
+            _damp(worse, sigma)
+        # even the shortest pseudo-time step fails at a local minimum of the merit that
+        # is not an equilibrium: restart from Newton and take the next step regardless
+        rejected[worse] += 1
+        rejected[go & ~worse] = 0
+        escape = worse & (rejected >= ESCAPE_AFTER)
+        sigma[escape] = st.ptc_min
+        rejected[escape] = 0
+        better = go & ~worse
+        gain = b.merit_np[better] / np.maximum(merit[better], 1e-300)
+        sigma[better] = np.maximum(sigma[better] * gain, st.ptc_min)
+        ratio[go] = new[go]
+        bad[go] = bad_new[go]
+        stale = lists_stale(b, go)
         if stale.any():
             rebuild_neighbours(b, stale)
             update_contacts(b, stale)
-            r3, b3 = _ratios(b, stale)
-            ratio[stale], bad[stale] = r3[stale], b3[stale]
+            r4, b4 = _ratios(b, stale)
+            ratio[stale], bad[stale] = r4[stale], b4[stale]
     failed = mask & ~conv
     b.err_np[failed] |= kn_.ERR_NOT_CONVERGED
     b.err_np |= b.err.to_numpy() & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
     compute_stress(b, mask)
     return StepReport(conv, iters, kry, resid, b.err_np.copy(),
-                      b.rebuilds - rebuilds0)
+                      b.rebuilds - rebuilds0, fire)
 
 
 def solve_step(batch, dE, mask=None) -> StepReport:

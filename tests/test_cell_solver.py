@@ -405,3 +405,48 @@ def test_step_cap_limits_each_disk(ti_runtime):
     cap = 0.05 * b.r_np[0]
     assert np.allclose(du[0], [0.6 * cap, 0.8 * cap, -cap], rtol=1e-12), du[0]
     assert np.array_equal(du[1], dx[1]) and np.all(du[2:] == 0)
+
+
+# ------------------------------------------------------------------ relaxation fallback
+def _shaken(b, cell, amplitude, seed):
+    """Set the trial du of one cell to random motions up to amplitude * r (mm)."""
+    sl = b.cell_slice(cell)
+    r = b.r.to_numpy()[sl].astype(np.float64)
+    du = b.du.to_numpy()
+    du[sl] = amplitude * r[:, None] * np.random.default_rng(seed).uniform(-1, 1, (len(r), 3))
+    b.du.from_numpy(du)
+    return sl
+
+
+def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime):
+    """The pseudo-dynamic fallback (taichi_gem/relax.py): every disk of the converged
+    200-disk cell shaken by up to 0.5 % of its radius (about its contact overlaps; residual
+    4x the mean contact force);
+    FIRE brings the largest residual below 1e-3 of the mean contact force, the Newton
+    iteration then reaches tol_eq; the result is the same bitwise alone and in a batch
+    with a different cell."""
+    from taichi_gem import solver
+    from taichi_gem.packing import read_packing
+    from taichi_gem.relax import relax
+    from taichi_gem.generate import default_packing_path
+
+    pk = read_packing(default_packing_path())
+    out = []
+    for packs, c in (([pk], 0), ([jammed_hex(4, 4, seed=3), pk], 1)):
+        b = equilibrated(packs, ContactParams(50, 35, 25), SolverSettings())
+        solver.set_step(b, np.zeros((2, 2)), np.ones(b.C, bool))
+        sl = _shaken(b, c, 0.005, seed=7)
+        cells = np.zeros(b.C, bool)
+        cells[c] = True
+        solver.update_contacts(b, cells)
+        before, _ = solver._ratios(b, cells)
+        steps = relax(b, cells, 1e-3, 3000)
+        after, bad = solver._ratios(b, cells)
+        assert before[c] > 0.1 and not bad[c], f"shaken residual ratio {before[c]}"
+        assert after[c] <= 1e-3 and steps[c] < 3000, (
+            f"relaxation left ratio {after[c]:.3g} after {steps[c]} steps")
+        rep = solver.equilibrate(b, cells)
+        assert rep.converged[c], f"Newton after relaxation: {rep.residual[c]:.3g}"
+        out.append((steps[c], b.du.to_numpy()[sl].copy(), b.stress_voigt()[c]))
+    assert out[0][0] == out[1][0], "relaxation steps depend on the batch"
+    assert np.array_equal(out[0][1], out[1][1]) and np.array_equal(out[0][2], out[1][2])

@@ -178,13 +178,16 @@ def test_newton_with_the_consistent_tangent_converges_quadratically(ti_runtime):
 
 
 def test_bisection_recovers_an_oversized_step_and_has_a_floor(ti_runtime):
-    """A 5 % strain step makes two cells stall: the step is cut and recovers; the failure
-    names the Gauss points. A step that cannot be cut (floor = the step) stops with a
-    one-line error and leaves the committed state untouched."""
+    """A 5 % strain step is more than cells allowed 27 iterations and no relaxation can
+    do (its halves need fewer; the default solver takes the whole step): the step is cut
+    and recovers; the failure names the Gauss points. A step that cannot
+    be cut (floor = the step) stops with a one-line error and leaves the committed state
+    untouched."""
     from taichi_gem.fe2 import CoupledError, advance, equilibrate_initial
 
     mesh = rectangle(1.0, 2.0, 1, 2)
-    mat = cells(jammed_hex(4, 4, seed=3), mesh.n_gp, settings=SolverSettings())
+    mat = cells(jammed_hex(4, 4, seed=3), mesh.n_gp,
+                settings=SolverSettings(max_newton=27, max_relax=0))
     loading = biaxial(mat, 0.1)
     state, _, _ = equilibrate_initial(mesh, mat, loading)
     committed, cell_stress = mat.committed_stress.copy(), mat.batch.stress_voigt()

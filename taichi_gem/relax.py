@@ -1,0 +1,105 @@
+"""Pseudo-dynamic relaxation (FIRE) of stalled cells: the fallback of the equilibrium solve.
+
+Near an instability (a force chain buckles, a disk is squeezed out of its cage) a cell's
+step may have no equilibrium near the current iterate, and the Newton iteration stalls at
+a local minimum of its residual norm. Damped pseudo-dynamics follows the out-of-balance
+forces instead, as the physical (quasi-static) system would, until it settles near the
+next stable equilibrium; the Newton iteration then resumes from there.
+
+The dynamics is FIRE (Bitzek et al., PRL 97, 170201, 2006) on the trial fluctuations du
+of the step map, with the block-Jacobi diagonal of K_S as the mass matrix (so a pseudo
+time step of order 1 is stable whatever kn and the disk sizes):
+
+    a = M^-1 r(du),   v <- (1 - alpha) v + alpha |v| a/|a|  when  P = v . r > 0,
+    v <- 0, dt <- dt/2, alpha <- alpha0                      when  P <= 0,
+    v <- v + dt a,    du <- du + dt v (each disk capped at max_step_fraction r).
+
+Every quantity is per cell (its own dt, alpha, counter), so a cell's path does not depend
+on which other cells relax with it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from taichi_gem import kernels_krylov as kk
+
+DT0, DT_MAX = 0.1, 1.0  # pseudo time steps (mass = K_S diagonal blocks)
+N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99  # FIRE's published values
+CHECK_EVERY = 10  # iterations between residual checks and neighbour-list checks
+
+
+def relax(batch, cells, target, max_steps) -> np.ndarray:
+    """Relax the masked cells until their residual ratio is below ``target`` (or
+    ``max_steps`` pseudo-time steps). Returns the (C,) number of steps taken.
+
+    On return the cells' contacts and residuals are current (``batch.res``,
+    ``batch.resmax_np``, ...), and their operators must be prepared again.
+    """
+    from taichi_gem import solver
+
+    b = batch
+    st = b.settings
+    C = b.C
+    act = np.asarray(cells, dtype=bool).copy()
+    steps = np.zeros(C, dtype=np.int64)
+    if not act.any():
+        return steps
+    v, z, tmp = b.fire_v, b.work["z"], b.work["t"]
+    dt = np.full(C, DT0)
+    alpha = np.full(C, ALPHA0)
+    npos = np.zeros(C, dtype=np.int64)
+    b.set_active(act)
+    kk.lincomb(b.d_cell, b.active, solver._scal(b, 0.0), v, solver._scal(b, 0.0, "b"), v, v)
+    solver.update_contacts(b, act)
+    solver.prepare_operators(b, act, shift=0.0)
+    for k in range(max_steps):
+        if k % CHECK_EVERY == 0:
+            ratio, bad = solver._ratios(b, act)
+            act &= ~bad & (ratio > target)
+            if not act.any():
+                break
+            if k > 0:
+                stale = solver.lists_stale(b, act)
+                if stale.any():
+                    solver.rebuild_neighbours(b, stale)
+                    solver.update_contacts(b, stale)
+                solver.prepare_operators(b, act, shift=0.0)
+        b.set_active(act)
+        kk.precondition(b.d_cell, b.active, b.Minv, b.res, z)
+        P = _dot(b, v, b.res)
+        vv = np.sqrt(np.maximum(_dot(b, v, v), 0.0))
+        zz = np.sqrt(np.maximum(_dot(b, z, z), 0.0))
+        up = act & (P > 0)
+        down = act & ~up
+        mix = np.where(zz > 0, alpha * vv / np.where(zz > 0, zz, 1.0), 0.0)
+        a = np.where(up, 1.0 - alpha, 0.0)
+        c = np.where(up, mix, 0.0)
+        _lincomb(b, a, v, c, z, v)  # FIRE mixing, or v = 0 where P <= 0
+        npos[up] += 1
+        grow = up & (npos > N_MIN)
+        dt[grow] = np.minimum(dt[grow] * F_INC, DT_MAX)
+        alpha[grow] *= F_ALPHA
+        dt[down] *= F_DEC
+        alpha[down] = ALPHA0
+        npos[down] = 0
+        _lincomb(b, np.ones(C), v, dt, z, v)  # v += dt a
+        _lincomb(b, dt, v, np.zeros(C), v, tmp)  # tmp = dt v
+        kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, tmp, b.du)
+        kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
+        solver.update_contacts(b, act)
+        steps[act] += 1
+    solver._ratios(b, np.asarray(cells, dtype=bool))
+    return steps
+
+
+def _dot(b, x, y):
+    out = b.cell_scal["d"]
+    kk.cell_dot(b.d0, b.nd, b.active, x, y, out)
+    return out.to_numpy().astype(np.float64)
+
+
+def _lincomb(b, alpha, x, beta, y, out):
+    b.cell_scal["a"].from_numpy(np.asarray(alpha, dtype=b.npf))
+    b.cell_scal["b"].from_numpy(np.asarray(beta, dtype=b.npf))
+    kk.lincomb(b.d_cell, b.active, b.cell_scal["a"], x, b.cell_scal["b"], y, out)
