@@ -15,6 +15,8 @@ COMMANDS = {
     "rve": "taichi_gem.cmd_rve",
     "pack": "taichi_gem.cmd_pack",
     "run": "taichi_gem.cmd_run",
+    "plot": "taichi_gem.cmd_plot",
+    "example": "taichi_gem.cmd_example",
 }
 
 

@@ -112,8 +112,9 @@ def build_problem(scene) -> Problem:
         return Loads(tuple(dirichlet), tuple(forces))
 
     names = []
-    for s in [bc.set for bc in scene.displacements] + [ld.set for ld in scene.loads]:
-        if s not in names:
+    sides = [s for s in ("top", "bottom", "left", "right") if s in mesh.node_sets]
+    for s in [bc.set for bc in scene.displacements] + [ld.set for ld in scene.loads] + sides:
+        if s not in names and (s in mesh.node_sets or s in mesh.edge_sets):
             names.append(s)
     return Problem(scene, mesh, quad, material, loading, tuple(names), scene.path.factors)
 
@@ -227,6 +228,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     from taichi_gem.checkpoint import load_checkpoint, save_checkpoint
     from taichi_gem.fe2 import CoupledError, advance, equilibrate_initial, step_record
     from taichi_gem.output import SeriesWriter
+    from taichi_gem.probes import cell_snapshot, nearest_gauss_point, write_snapshot
 
     out = Path(out)
     sv, rs = scene.solver, scene.run
@@ -242,9 +244,20 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     factors = problem.factors
     out.mkdir(parents=True, exist_ok=True)
     writer = SeriesWriter(out, mesh, quad, gauss=rs.gauss_output)
+    gxy = quad.x.reshape(-1, 2)
+    probes = {p.name: nearest_gauss_point(gxy, p.x_mm, p.y_mm) for p in scene.probes}
     info = {"scene": str(Path(scene.source).resolve()), "fingerprint": scene.fingerprint,
             "n_gp": int(mesh.n_gp), "n_disks": int(material.batch.n),
-            "load_steps": len(factors) - 1}
+            "load_steps": len(factors) - 1,
+            "probes": {k: {"gp": g, "x_mm": float(gxy[g, 0]), "y_mm": float(gxy[g, 1])}
+                       for k, g in probes.items()},
+            "title": rs.title, "render_steps": list(rs.render_steps), "magnify": rs.magnify}
+    if all(s_ in mesh.node_sets for s_ in ("top", "bottom", "left", "right")):
+        lo, hi = mesh.nodes.min(axis=0), mesh.nodes.max(axis=0)
+        side = [ld.p_MPa for ld in scene.loads
+                if ld.kind == "pressure" and ld.set in ("left", "right") and ld.follow == "constant"]
+        info["specimen"] = {"width_mm": float(hi[0] - lo[0]), "height_mm": float(hi[1] - lo[1]),
+                            "lateral_MPa": float(side[0]) if side else 0.0}
     if runtime is not None:
         info.update(arch=runtime.arch, resolved_arch=runtime.resolved_arch,
                     precision=runtime.precision)
@@ -262,6 +275,9 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                          {"contacts": counts[:, 0], "sliding": counts[:, 1],
                           "broken_bonds": counts[:, 2]})
             hist.written = list(writer.steps)
+            for name, g in probes.items():
+                write_snapshot(out / "probes" / name / f"step_{k:05d}.npz",
+                               cell_snapshot(material.batch, g), gp=g, step=k, load_factor=lam)
         _write_histories(out, problem, hist)
 
     def checkpoint(k, lam, state, hist):
@@ -270,6 +286,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
 
     def status(st, k, lam, msg=""):
         doc = dict(info, status=st, last_step=int(k), load_factor=float(lam), message=msg,
+                   loose_cell_solves=int(material.stats.loose_cells),
                    updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
         (out / "run.json").write_text(json.dumps(doc, indent=2) + "\n")
 
@@ -329,6 +346,10 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     finally:
         bar.close()
     status("finished", n_total, lam)
+    if rs.figures:
+        from taichi_gem.figures import make_figures
+
+        make_figures(out)
     return RunSummary("finished", done, n_total, lam, "", out)
 
 
@@ -350,6 +371,7 @@ def run(args) -> int:
     if summary.status == "stopped":
         print(head + summary.message + f"; wrote {out}")
         return 0
+    figs = out / "figures"
     print(head + f"{summary.steps_done} load steps to load factor {summary.load_factor:.6g}; "
-          f"wrote {out}")
+          f"wrote {out}" + (f"; pictures in {figs}" if figs.is_dir() else ""))
     return 0

@@ -37,6 +37,7 @@ from macro import (
 )
 from taichi_gem.kernels_neighbors import (
     ERR_KRYLOV,
+    ERR_LOOSE,
     ERR_LOST_CONTACT,
     ERR_NONFINITE,
     ERR_NOT_CONVERGED,
@@ -97,6 +98,9 @@ class CellStats:
     tangent_warnings : int
         Trials in which some cell's tangent solve stopped short of its tolerance (the
         tangent is then approximate: Newton slows down but the residual stays exact).
+    loose_cells : int
+        Cell solves (summed over trials) accepted at ``tol_stall`` after a stall
+        (error bit ``ERR_LOOSE``; see :class:`~taichi_gem.params.SolverSettings`).
     """
 
     trials: int = 0
@@ -106,6 +110,7 @@ class CellStats:
     failures: int = 0
     last_failure: str = ""
     tangent_warnings: int = 0
+    loose_cells: int = 0
 
     @property
     def cell_s(self) -> float:
@@ -206,6 +211,7 @@ class CellMaterial:
         self.stats.tangent_s += time.perf_counter() - t1
         if np.any(b.err_np & ERR_KRYLOV):
             self.stats.tangent_warnings += 1
+        self.stats.loose_cells += int(np.count_nonzero(rep.error & ERR_LOOSE))
         if not (np.all(np.isfinite(stress)) and np.all(np.isfinite(tangent))):
             bad = ~np.isfinite(stress).all(1) | ~np.isfinite(tangent).all((1, 2))
             gp = int(np.flatnonzero(bad)[0])

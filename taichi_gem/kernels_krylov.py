@@ -82,73 +82,230 @@ def add_clamped(
             du[i] += ti.Vector([st * step[0], st * step[1], sw * step[2]])
 
 
+# ----------------------------------------------------------------------------------
+# BiCGSTAB with its per-cell scalars on the device: st[c] = (rho, rho_prev, alpha, omega,
+# |b|, relres). A cell that converges (relres <= rtol) or breaks down clears its own
+# active flag, so the host only polls the flags: three fused launches per iteration
+# besides the two matvecs and preconditioner applications, and no per-iteration transfer
+# of scalars. (Locals are rebuilt by constructors, never component-stored in branches.)
+
+
+@ti.func
+def _div(a, b):
+    return a / b if b != 0.0 else 0.0
+
+
 @ti.kernel
-def bicg_direction(
-    d_cell: ti.types.ndarray(), active: ti.types.ndarray(), beta: ti.types.ndarray(),
-    omega: ti.types.ndarray(), r: ti.types.ndarray(), v: ti.types.ndarray(),
-    p: ti.types.ndarray(),
+def bicg_init(
+    d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
+    b: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
+    rhat: ti.types.ndarray(), p: ti.types.ndarray(), v: ti.types.ndarray(),
+    st: ti.types.ndarray(), conv: ti.types.ndarray(), iters: ti.types.ndarray(),
 ):
-    """BiCGSTAB search direction p = r + beta (p - omega v)."""
+    """x = 0, r = rhat = b, p = v = 0; st = (|b|^2, 1, 1, 1, |b|, 0); a zero b converges."""
+    for c in range(d0.shape[0]):
+        if active[c] != 0:
+            bb = 0.0
+            for i in range(d0[c], d0[c] + nd[c]):
+                bi = b[i]
+                x[i] = ti.Vector([0.0, 0.0, 0.0])
+                r[i] = bi
+                rhat[i] = bi
+                p[i] = ti.Vector([0.0, 0.0, 0.0])
+                v[i] = ti.Vector([0.0, 0.0, 0.0])
+                bb += bi.dot(bi)
+            st[c] = ti.Vector([bb, 1.0, 1.0, 1.0, ti.sqrt(bb), 0.0])
+            iters[c] = 0
+            conv[c] = 0
+            if bb == 0.0:
+                conv[c] = 1
+                active[c] = 0
+
+
+@ti.kernel
+def bicg_dir(
+    d_cell: ti.types.ndarray(), active: ti.types.ndarray(), st: ti.types.ndarray(),
+    r: ti.types.ndarray(), v: ti.types.ndarray(), p: ti.types.ndarray(),
+):
+    """p = r + beta (p - omega v), beta = (rho / rho_prev) (alpha / omega)."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
-            p[i] = r[i] + beta[c] * (p[i] - omega[c] * v[i])
+            k = st[c]
+            beta = _div(k[0], k[1]) * _div(k[2], k[3])
+            p[i] = r[i] + beta * (p[i] - k[3] * v[i])
 
 
 @ti.kernel
-def bicg_half_step(
+def bicg_half(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    alpha: ti.types.ndarray(), r: ti.types.ndarray(), v: ti.types.ndarray(),
-    phat: ti.types.ndarray(), s: ti.types.ndarray(), x: ti.types.ndarray(),
-    ss: ti.types.ndarray(),
+    rtol: float, st: ti.types.ndarray(), rhat: ti.types.ndarray(), v: ti.types.ndarray(),
+    r: ti.types.ndarray(), phat: ti.types.ndarray(), s: ti.types.ndarray(),
+    x: ti.types.ndarray(), conv: ti.types.ndarray(), iters: ti.types.ndarray(),
 ):
-    """s = r - alpha v, x += alpha phat, ss[c] = s.s (one pass per cell)."""
+    """alpha = rho / (rhat . v); s = r - alpha v; x += alpha phat; stop when |s| small."""
     for c in range(d0.shape[0]):
         if active[c] != 0:
-            acc = 0.0
+            k = st[c]
+            rv = 0.0
             for i in range(d0[c], d0[c] + nd[c]):
-                si = r[i] - alpha[c] * v[i]
+                rv += rhat[i].dot(v[i])
+            alpha = _div(k[0], rv)
+            ss = 0.0
+            for i in range(d0[c], d0[c] + nd[c]):
+                si = r[i] - alpha * v[i]
                 s[i] = si
-                x[i] += alpha[c] * phat[i]
-                acc += si.dot(si)
-            ss[c] = acc
+                x[i] += alpha * phat[i]
+                ss += si.dot(si)
+            relres = ti.sqrt(ss) / k[4]
+            st[c] = ti.Vector([k[0], k[1], alpha, k[3], k[4], relres])
+            iters[c] += 1
+            if relres <= rtol:
+                conv[c] = 1
+                active[c] = 0
+            elif rv == 0.0:
+                active[c] = 0  # breakdown
 
 
 @ti.kernel
-def two_dots(
+def bicg_full(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    t: ti.types.ndarray(), s: ti.types.ndarray(), tt: ti.types.ndarray(),
-    ts: ti.types.ndarray(),
-):
-    """tt[c] = t.t and ts[c] = t.s in one pass."""
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
-            a = 0.0
-            b = 0.0
-            for i in range(d0[c], d0[c] + nd[c]):
-                a += t[i].dot(t[i])
-                b += t[i].dot(s[i])
-            tt[c] = a
-            ts[c] = b
-
-
-@ti.kernel
-def bicg_full_step(
-    d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    omega: ti.types.ndarray(), s: ti.types.ndarray(), t: ti.types.ndarray(),
+    rtol: float, st: ti.types.ndarray(), s: ti.types.ndarray(), t: ti.types.ndarray(),
     z: ti.types.ndarray(), rhat: ti.types.ndarray(), x: ti.types.ndarray(),
-    r: ti.types.ndarray(), rr: ti.types.ndarray(), rho: ti.types.ndarray(),
+    r: ti.types.ndarray(), conv: ti.types.ndarray(),
 ):
-    """x += omega z, r = s - omega t, rr[c] = r.r, rho[c] = rhat.r (one pass per cell)."""
+    """omega = (t . s) / (t . t); x += omega z; r = s - omega t; rho_new = rhat . r."""
     for c in range(d0.shape[0]):
         if active[c] != 0:
-            a = 0.0
-            b = 0.0
+            k = st[c]
+            tt = 0.0
+            ts = 0.0
             for i in range(d0[c], d0[c] + nd[c]):
-                x[i] += omega[c] * z[i]
-                ri = s[i] - omega[c] * t[i]
+                tt += t[i].dot(t[i])
+                ts += t[i].dot(s[i])
+            omega = _div(ts, tt)
+            rr = 0.0
+            rho = 0.0
+            for i in range(d0[c], d0[c] + nd[c]):
+                x[i] += omega * z[i]
+                ri = s[i] - omega * t[i]
                 r[i] = ri
-                a += ri.dot(ri)
-                b += rhat[i].dot(ri)
-            rr[c] = a
-            rho[c] = b
+                rr += ri.dot(ri)
+                rho += rhat[i].dot(ri)
+            relres = ti.sqrt(rr) / k[4]
+            st[c] = ti.Vector([rho, k[0], k[2], omega, k[4], relres])
+            if relres <= rtol:
+                conv[c] = 1
+                active[c] = 0
+            elif rho == 0.0 or omega == 0.0:
+                active[c] = 0  # breakdown
+
+
+# ----------------------------------------------------------------------------------
+# One BiCGSTAB iteration with the exact Jacobian in two launches: each kernel's top-level
+# loops run one after the other (Taichi offloads them in order), so the preconditioner,
+# the matvec and the per-cell update share a launch. Same arithmetic as the separate
+# kernels (bitwise).
+
+
+@ti.func
+def _kt_row(i, c, kn: ti.template(), reg, shift: ti.template(), e_cnt: ti.template(),
+            e_j: ti.template(), kt_J: ti.template(), v: ti.template()):
+    """Row i of (K_T + (reg + shift[c]) kn I) v: the body of kernels_stiffness.apply_kt."""
+    vi = v[i]
+    acc = (reg + shift[c]) * kn[c] * vi
+    for q in range(e_cnt[i]):
+        e = q * e_cnt.shape[0] + i
+        vj = v[e_j[e]]
+        acc += kt_J[e] @ ti.Vector([vj[0] - vi[0], vj[1] - vi[1], vi[2] + vj[2]])
+    return acc
+
+
+@ti.kernel
+def bicg_kt_first(
+    d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
+    active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
+    Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
+    e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
+    r: ti.types.ndarray(), rhat: ti.types.ndarray(), p: ti.types.ndarray(),
+    phat: ti.types.ndarray(), v: ti.types.ndarray(), s: ti.types.ndarray(),
+    x: ti.types.ndarray(), conv: ti.types.ndarray(), iters: ti.types.ndarray(),
+):
+    """p = r + beta (p - omega v); phat = Minv p; v = K_T phat; then :func:`bicg_half`."""
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            k = st[c]
+            beta = _div(k[0], k[1]) * _div(k[2], k[3])
+            pi = r[i] + beta * (p[i] - k[3] * v[i])
+            p[i] = pi
+            phat[i] = Minv[i] @ pi
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            v[i] = _kt_row(i, c, kn, reg, shift, e_cnt, e_j, kt_J, phat)
+    for c in range(d0.shape[0]):
+        if active[c] != 0:
+            k = st[c]
+            rv = 0.0
+            for i in range(d0[c], d0[c] + nd[c]):
+                rv += rhat[i].dot(v[i])
+            alpha = _div(k[0], rv)
+            ss = 0.0
+            for i in range(d0[c], d0[c] + nd[c]):
+                si = r[i] - alpha * v[i]
+                s[i] = si
+                x[i] += alpha * phat[i]
+                ss += si.dot(si)
+            relres = ti.sqrt(ss) / k[4]
+            st[c] = ti.Vector([k[0], k[1], alpha, k[3], k[4], relres])
+            iters[c] += 1
+            if relres <= rtol:
+                conv[c] = 1
+                active[c] = 0
+            elif rv == 0.0:
+                active[c] = 0  # breakdown
+
+
+@ti.kernel
+def bicg_kt_second(
+    d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
+    active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
+    Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
+    e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
+    s: ti.types.ndarray(), z: ti.types.ndarray(), t: ti.types.ndarray(),
+    rhat: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
+    conv: ti.types.ndarray(),
+):
+    """z = Minv s; t = K_T z; then :func:`bicg_full`."""
+    for i in range(d_cell.shape[0]):
+        if active[d_cell[i]] != 0:
+            z[i] = Minv[i] @ s[i]
+    for i in range(d_cell.shape[0]):
+        c = d_cell[i]
+        if active[c] != 0:
+            t[i] = _kt_row(i, c, kn, reg, shift, e_cnt, e_j, kt_J, z)
+    for c in range(d0.shape[0]):
+        if active[c] != 0:
+            k = st[c]
+            tt = 0.0
+            ts = 0.0
+            for i in range(d0[c], d0[c] + nd[c]):
+                tt += t[i].dot(t[i])
+                ts += t[i].dot(s[i])
+            omega = _div(ts, tt)
+            rr = 0.0
+            rho = 0.0
+            for i in range(d0[c], d0[c] + nd[c]):
+                x[i] += omega * z[i]
+                ri = s[i] - omega * t[i]
+                r[i] = ri
+                rr += ri.dot(ri)
+                rho += rhat[i].dot(ri)
+            relres = ti.sqrt(rr) / k[4]
+            st[c] = ti.Vector([rho, k[0], k[2], omega, k[4], relres])
+            if relres <= rtol:
+                conv[c] = 1
+                active[c] = 0
+            elif rho == 0.0 or omega == 0.0:
+                active[c] = 0  # breakdown

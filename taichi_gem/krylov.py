@@ -17,6 +17,9 @@ from taichi_gem import kernels_krylov as kk
 from taichi_gem import kernels_stiffness as ks
 
 
+POLL_EVERY = 2  # BiCGSTAB iterations between polls of the cells' active flags
+
+
 @dataclass
 class KrylovResult:
     """Per-cell outcome: iterations, final relative residual, converged flag."""
@@ -126,70 +129,38 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
 def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero).
 
-    The vector updates and their reductions are fused into per-cell passes
-    (:mod:`taichi_gem.kernels_krylov`): five launches per iteration besides the two
-    matvecs and two preconditioner applications.
+    The per-cell scalars live on the device (:func:`kernels_krylov.bicg_init` and
+    friends): three fused launches per iteration besides the two matvecs and two
+    preconditioner applications; the host polls only the cells' active flags.
     """
     b = batch
     w = b.work
     r, rhat, p, v, s, t, z = w["r"], w["rhat"], w["p"], w["v"], w["s"], w["t"], w["z"]
     phat = w["q"]
     mask = np.asarray(mask, dtype=bool)
-    C = b.C
-    zeros, ones = np.zeros(C), np.ones(C)
+    st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
     b.set_active(mask)
-    _lincomb(b, zeros, rhs, zeros, rhs, x)
-    _lincomb(b, ones, rhs, zeros, rhs, r)
-    _lincomb(b, ones, rhs, zeros, rhs, rhat)
-    _lincomb(b, zeros, rhs, zeros, rhs, p)
-    _lincomb(b, zeros, rhs, zeros, rhs, v)
-    bnorm = np.where(mask, np.sqrt(np.abs(_dot(b, r, r))), 0.0)
-    rho_prev = np.ones(C)
-    rho = bnorm**2  # rhat . r with rhat = r
-    alpha = np.ones(C)
-    omega = np.ones(C)
-    iters = np.zeros(C, dtype=np.int64)
-    relres = np.zeros(C)
-    act = mask & (bnorm > 0)
-    conv = mask & ~act
-    cs = b.cell_scal
-    for _ in range(maxit):
-        if not act.any():
+    kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters)
+    fused = op.kind == "KT"
+    for k in range(maxit):
+        if k % POLL_EVERY == 0 and not b.active.to_numpy().any():
             break
-        b.set_active(act)
-        beta = _safe_div(rho, rho_prev) * _safe_div(alpha, omega)
-        cs["a"].from_numpy(beta.astype(b.npf))
-        cs["b"].from_numpy(omega.astype(b.npf))
-        kk.bicg_direction(b.d_cell, b.active, cs["a"], cs["b"], r, v, p)
+        if fused:  # two launches per iteration
+            kk.bicg_kt_first(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
+                             b.shift, b.e_cnt, b.e_j, b.kt_J, r, rhat, p, phat, v, s, x, conv,
+                             iters)
+            kk.bicg_kt_second(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
+                              b.shift, b.e_cnt, b.e_j, b.kt_J, s, z, t, rhat, x, r, conv)
+            continue
+        kk.bicg_dir(b.d_cell, b.active, st, r, v, p)
         kk.precondition(b.d_cell, b.active, b.Minv, p, phat)
         op.apply(phat, v)
-        alpha = _safe_div(rho, _dot(b, rhat, v))
-        cs["a"].from_numpy(alpha.astype(b.npf))
-        kk.bicg_half_step(b.d0, b.nd, b.active, cs["a"], r, v, phat, s, x, cs["c"])
-        ss = cs["c"].to_numpy().astype(np.float64)
-        iters[act] += 1
-        relres[act] = np.sqrt(np.abs(ss[act])) / bnorm[act]
-        early = act & (relres <= rtol)
-        conv |= early
-        act2 = act & ~early
-        if act2.any():
-            b.set_active(act2)
-            kk.precondition(b.d_cell, b.active, b.Minv, s, z)
-            op.apply(z, t)
-            kk.two_dots(b.d0, b.nd, b.active, t, s, cs["c"], cs["d"])
-            omega = _safe_div(cs["d"].to_numpy().astype(np.float64),
-                              cs["c"].to_numpy().astype(np.float64))
-            cs["b"].from_numpy(omega.astype(b.npf))
-            kk.bicg_full_step(b.d0, b.nd, b.active, cs["b"], s, t, z, rhat, x, r, cs["c"],
-                              cs["d"])
-            rr = cs["c"].to_numpy().astype(np.float64)
-            rho_prev, rho = rho, cs["d"].to_numpy().astype(np.float64)
-            relres[act2] = np.sqrt(np.abs(rr[act2])) / bnorm[act2]
-            ok = act2 & (relres <= rtol)
-            conv |= ok
-            breakdown = act2 & ((rho == 0) | (omega == 0))
-            act = act2 & ~ok & ~breakdown
-        else:
-            act = act2
+        kk.bicg_half(b.d0, b.nd, b.active, rtol, st, rhat, v, r, phat, s, x, conv, iters)
+        kk.precondition(b.d_cell, b.active, b.Minv, s, z)
+        op.apply(z, t)
+        kk.bicg_full(b.d0, b.nd, b.active, rtol, st, s, t, z, rhat, x, r, conv)
     b.set_active(mask)
-    return KrylovResult(iters, relres, conv)
+    relres = b.bicg_state.to_numpy()[:, 5].astype(np.float64)
+    ok = mask & (conv.to_numpy() != 0)
+    return KrylovResult(np.where(mask, iters.to_numpy(), 0).astype(np.int64),
+                        np.where(mask, relres, 0.0), ok)

@@ -67,6 +67,14 @@ class SolverSettings:
         |(F1, F2, M/r)| <= tol_eq * (mean |f| over active contacts of its cell)
         + 100 eps kn L (the rounding noise of forces in a cell of size L, so that a
         stress-free cell converges too).
+    tol_stall : float
+        A cell whose iteration stalls (even after the relaxation fallback) or runs out of
+        iterations is still accepted when its largest disk residual is below tol_stall
+        times its mean contact force; it is flagged (error bit ``ERR_LOOSE``, counted by
+        the FE2 driver) instead of failing. Near an instability (a disk squeezed out of
+        its cage) the last disk can need a large rearrangement to balance exactly, while
+        the cell's stress is already that of equilibrium to this relative size. Set it to
+        tol_eq to turn the acceptance off.
     pcg_rtol : float
         Relative residual reduction asked of each inner Krylov solve (inexact Newton).
         A loose 0.3 is both faster and more robust than 1e-3 on frictional cells
@@ -79,7 +87,8 @@ class SolverSettings:
         not converged.
     max_krylov : int
         Krylov iterations per Newton direction (a direction that needs more is abandoned
-        for a K_S step); the tangent's condensation solves get five times as many.
+        and the cell's pseudo-time shift grows); the tangent's condensation solves get 20
+        times as many.
     skin : float
         Neighbour-list skin as a fraction of the mean radius.
     max_step_fraction : float
@@ -111,10 +120,11 @@ class SolverSettings:
     """
 
     tol_eq: float = 1e-8
+    tol_stall: float = 1e-3
     pcg_rtol: float = 0.3
     tangent_rtol: float = 1e-8
     max_newton: int = 200
-    max_krylov: int = 400
+    max_krylov: int = 100
     skin: float = 0.2
     max_step_fraction: float = 0.05
     reg: float = 1e-9
@@ -123,11 +133,11 @@ class SolverSettings:
     tangent_slip_reg: float = 1e-6
     line_search: int = 4
     ptc_min: float = 1e-6
-    max_relax: int = 2
-    relax_steps: int = 2000
+    max_relax: int = 1
+    relax_steps: int = 500
 
     def __post_init__(self):
-        for name in ("tol_eq", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
+        for name in ("tol_eq", "tol_stall", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
                      "slip_factor", "newton_slip_reg", "tangent_slip_reg", "ptc_min"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):

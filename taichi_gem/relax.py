@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from taichi_gem import kernels_krylov as kk
+from taichi_gem import kernels_relax as kr
 
 DT0, DT_MAX = 0.1, 1.0  # pseudo time steps (mass = K_S diagonal blocks)
 N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99  # FIRE's published values
@@ -45,7 +46,7 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
     steps = np.zeros(C, dtype=np.int64)
     if not act.any():
         return steps
-    v, z, tmp = b.fire_v, b.work["z"], b.work["t"]
+    v, z = b.fire_v, b.work["z"]
     dt = np.full(C, DT0)
     alpha = np.full(C, ALPHA0)
     npos = np.zeros(C, dtype=np.int64)
@@ -66,40 +67,27 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
                     solver.update_contacts(b, stale)
                 solver.prepare_operators(b, act, shift=0.0)
         b.set_active(act)
-        kk.precondition(b.d_cell, b.active, b.Minv, b.res, z)
-        P = _dot(b, v, b.res)
-        vv = np.sqrt(np.maximum(_dot(b, v, v), 0.0))
-        zz = np.sqrt(np.maximum(_dot(b, z, z), 0.0))
+        kr.fire_power(b.d0, b.nd, b.active, b.Minv, b.res, v, z, b.fire_sums)
+        P, vv, zz = b.fire_sums.to_numpy().astype(np.float64).T
+        vv, zz = np.sqrt(np.maximum(vv, 0.0)), np.sqrt(np.maximum(zz, 0.0))
         up = act & (P > 0)
         down = act & ~up
         mix = np.where(zz > 0, alpha * vv / np.where(zz > 0, zz, 1.0), 0.0)
-        a = np.where(up, 1.0 - alpha, 0.0)
-        c = np.where(up, mix, 0.0)
-        _lincomb(b, a, v, c, z, v)  # FIRE mixing, or v = 0 where P <= 0
         npos[up] += 1
         grow = up & (npos > N_MIN)
         dt[grow] = np.minimum(dt[grow] * F_INC, DT_MAX)
+        alpha_now = alpha.copy()
         alpha[grow] *= F_ALPHA
         dt[down] *= F_DEC
         alpha[down] = ALPHA0
         npos[down] = 0
-        _lincomb(b, np.ones(C), v, dt, z, v)  # v += dt a
-        _lincomb(b, dt, v, np.zeros(C), v, tmp)  # tmp = dt v
-        kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, tmp, b.du)
+        # FIRE mixing (or v = 0 where P <= 0), then v += dt a and du += dt v
+        coef = np.column_stack([np.where(up, 1.0 - alpha_now, 0.0),
+                                np.where(up, mix, 0.0), dt])
+        b.fire_coef.from_numpy(coef.astype(b.npf))
+        kr.fire_move(b.d_cell, b.active, b.fire_coef, z, b.r, st.max_step_fraction, v, b.du)
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
         solver.update_contacts(b, act)
         steps[act] += 1
     solver._ratios(b, np.asarray(cells, dtype=bool))
     return steps
-
-
-def _dot(b, x, y):
-    out = b.cell_scal["d"]
-    kk.cell_dot(b.d0, b.nd, b.active, x, y, out)
-    return out.to_numpy().astype(np.float64)
-
-
-def _lincomb(b, alpha, x, beta, y, out):
-    b.cell_scal["a"].from_numpy(np.asarray(alpha, dtype=b.npf))
-    b.cell_scal["b"].from_numpy(np.asarray(beta, dtype=b.npf))
-    kk.lincomb(b.d_cell, b.active, b.cell_scal["a"], x, b.cell_scal["b"], y, out)

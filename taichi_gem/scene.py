@@ -51,6 +51,7 @@ __all__ = [
     "PathSpec",
     "DisplacementBC",
     "EdgeLoad",
+    "ProbeSpec",
     "load_scene",
     "parse_scene",
 ]
@@ -65,6 +66,18 @@ class RunSpec:
     output_every: int = 1
     checkpoint_every: int = 1
     gauss_output: bool = True
+    figures: bool = True
+    render_steps: tuple = ()
+    magnify: float = 1.0
+
+
+@dataclass(frozen=True)
+class ProbeSpec:
+    """``[[probe]]``: a Gauss point (the nearest to x_mm, y_mm) whose cell is saved."""
+
+    name: str
+    x_mm: float
+    y_mm: float
 
 
 @dataclass(frozen=True)
@@ -171,8 +184,9 @@ class Scene:
     loads : tuple of EdgeLoad
     fingerprint : str
         sha256 of what determines the results (mesh, cells and the packing file, loads,
-        path): a checkpoint resumes only a scene with the same fingerprint; ``[run]`` and
-        ``[solver]`` may change between a run and its resumption.
+        path): a checkpoint resumes only a scene with the same fingerprint; ``[run]``,
+        ``[solver]`` and ``[[probe]]`` may change between a run and its resumption.
+    probes : tuple of ProbeSpec
     """
 
     source: str
@@ -184,6 +198,7 @@ class Scene:
     displacements: tuple
     loads: tuple
     fingerprint: str
+    probes: tuple = ()
 
 
 # --------------------------------------------------------------------------- checking
@@ -284,6 +299,23 @@ def _run(source, data) -> RunSpec:
         output_every=t.get("output_every", "int", 1, "load steps", *_pos),
         checkpoint_every=t.get("checkpoint_every", "int", 1, "load steps", *_pos),
         gauss_output=t.get("gauss_output", "bool", True),
+        figures=t.get("figures", "bool", True),
+        render_steps=tuple(int(v) for v in t.get(
+            "render_steps", "floats", (), "load steps",
+            check=lambda v: all(x == int(x) and x >= 0 for x in v),
+            problem="must be load-step numbers (integers >= 0)")),
+        magnify=t.get("magnify", "float", 1.0, "", *_pos),
+    )
+    t.done()
+    return spec
+
+
+def _probe(t: _Table) -> ProbeSpec:
+    spec = ProbeSpec(
+        name=t.get("name", "str", check=lambda v: v.replace("_", "").replace("-", "").isalnum(),
+                   problem="must be letters, digits, '-' or '_' (it names a folder)"),
+        x_mm=t.get("x_mm", "float", unit="mm"),
+        y_mm=t.get("y_mm", "float", unit="mm"),
     )
     t.done()
     return spec
@@ -433,7 +465,7 @@ def _edge_load(kind):
 
 
 _TOP = ("run", "mesh", "cells", "solver", "path", "displacement", "pressure", "traction",
-        "cell_traction")
+        "cell_traction", "probe")
 
 
 def parse_scene(data: dict, source: str = "<scene>", base: Path | None = None) -> Scene:
@@ -472,13 +504,18 @@ def parse_scene(data: dict, source: str = "<scene>", base: Path | None = None) -
     if not disp:
         raise ValueError(f"{source}: no [[displacement]] condition: the macro problem needs "
                          "supports against rigid motion")
+    probes = _sets(source, "probe", data.get("probe", []), _probe)
+    names = [p.name for p in probes]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise ValueError(f"{source}: [[probe]] name = {dup!r}: used twice")
     fingerprint = _fingerprint(data, mesh, cells)
-    return Scene(source, run, mesh, cells, solver, path, disp, loads, fingerprint)
+    return Scene(source, run, mesh, cells, solver, path, disp, loads, fingerprint, probes)
 
 
 def _fingerprint(data, mesh: MeshSpec, cells: CellSpec) -> str:
     h = hashlib.sha256()
-    keep = {k: v for k, v in data.items() if k not in ("run", "solver")}
+    keep = {k: v for k, v in data.items() if k not in ("run", "solver", "probe")}
     h.update(json.dumps(keep, sort_keys=True, default=str).encode())
     for p in (mesh.file, cells.path):
         if p is not None:

@@ -39,6 +39,7 @@ VOIGT_UNITS = np.array(
 
 STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell gives up
 PTC_GROW = 10.0  # shift growth after a step that did not lower the residual
+TANGENT_KRYLOV = 20  # the condensation solves (tight tolerance) get this many times max_krylov
 ESCAPE_AFTER = 4  # consecutive rejected steps before one is taken regardless
 PTC_MAX = 1e3  # largest shift (x kn): steps of about residual / (1000 kn)
 
@@ -359,7 +360,11 @@ def equilibrate(batch, mask=None) -> StepReport:
                     h[again] = np.nan
                 stalled &= ~again
             if stalled.any():
-                b.err_np[stalled] |= kn_.ERR_STALLED
+                # a stalled cell already in equilibrium to tol_stall is accepted, flagged
+                loose = stalled & (ratio <= st.tol_stall)
+                conv |= loose
+                b.err_np[loose] |= kn_.ERR_LOOSE
+                b.err_np[stalled & ~loose] |= kn_.ERR_STALLED
                 act = act & ~stalled
         if not act.any() or it == st.max_newton:
             break
@@ -422,6 +427,9 @@ def equilibrate(batch, mask=None) -> StepReport:
             update_contacts(b, stale)
             r4, b4 = _ratios(b, stale)
             ratio[stale], bad[stale] = r4[stale], b4[stale]
+    last = act & ~conv & (ratio <= st.tol_stall)  # out of iterations, but within tol_stall
+    conv |= last
+    b.err_np[last] |= kn_.ERR_LOOSE
     failed = mask & ~conv
     b.err_np[failed] |= kn_.ERR_NOT_CONVERGED
     b.err_np |= b.err.to_numpy() & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
@@ -435,7 +443,7 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     m = batch.mask(mask).astype(bool)
     set_step(batch, dE, m)
     batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV
-                         | kn_.ERR_STALLED)
+                         | kn_.ERR_STALLED | kn_.ERR_LOOSE)
     return equilibrate(batch, m)
 
 
@@ -469,11 +477,11 @@ def tangent(batch, mask=None) -> np.ndarray:
         kk.lincomb(b.d_cell, b.active, _scal(b, -1.0), rhs, _scal(b, 0.0, "b"), rhs, rhs)  # -gather
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
-            ok |= pcg(b, op, rhs, x, sym, st.tangent_rtol, 5 * st.max_krylov).converged
+            ok |= pcg(b, op, rhs, x, sym, st.tangent_rtol, TANGENT_KRYLOV * st.max_krylov).converged
         # non-symmetric cells, and symmetric ones whose K_T is indefinite (PCG failed)
         rest = mask & ~ok
         if rest.any():
-            ok |= bicgstab(b, op, rhs, x, rest, st.tangent_rtol, 5 * st.max_krylov).converged
+            ok |= bicgstab(b, op, rhs, x, rest, st.tangent_rtol, TANGENT_KRYLOV * st.max_krylov).converged
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x)

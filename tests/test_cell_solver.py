@@ -450,3 +450,24 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime):
         out.append((steps[c], b.du.to_numpy()[sl].copy(), b.stress_voigt()[c]))
     assert out[0][0] == out[1][0], "relaxation steps depend on the batch"
     assert np.array_equal(out[0][1], out[1][1]) and np.array_equal(out[0][2], out[1][2])
+
+
+def test_stalled_cell_within_tol_stall_is_accepted_and_flagged(ti_runtime):
+    """A cell out of iterations is converged-with-a-flag (ERR_LOOSE) when its residual
+    ratio is within tol_stall, failed otherwise; the flag is cleared by the next solve."""
+    from taichi_gem import solver
+    from taichi_gem.kernels_neighbors import ERR_LOOSE, ERR_NOT_CONVERGED
+
+    pk = jammed_hex(4, 4, seed=3)
+    for tol_stall, ok in ((1.0, True), (1e-8, False)):
+        st = SolverSettings(max_newton=1, max_relax=0, tol_stall=tol_stall)
+        b = equilibrated([pk], ContactParams(50, 35, 25), SolverSettings())
+        b.settings = st
+        rep = b.solve(np.diag([0.0, -2e-3]))
+        assert rep.converged[0] == ok and rep.residual[0] > st.tol_eq, rep
+        assert bool(rep.error[0] & ERR_LOOSE) == ok
+        assert bool(rep.error[0] & ERR_NOT_CONVERGED) != ok
+        b.revert()
+    b.settings = SolverSettings()
+    rep = b.solve(np.diag([0.0, -2e-3]))
+    assert rep.converged[0] and rep.error[0] == 0, rep.error

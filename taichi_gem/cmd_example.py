@@ -1,0 +1,156 @@
+"""Run one of the paper's examples end to end and write its pictures.
+
+``taichi-gem example biaxial [--full] [--pressures 0.2,0.3,0.4] [--out DIR]`` runs the
+biaxial test of paper 4.2 (scene ``taichi_gem/data/scenes/biaxial.toml``, also
+``examples/biaxial.toml``) once per confining pressure, each in ``DIR/p<pressure>/`` with
+its figures, and draws the three specimen curves on one figure (Fig. 10) into
+``DIR/figures/``. Without ``--full`` the mesh is reduced to 1 x 2 elements (8 Gauss
+points) and 12 load steps, a few minutes on two cores; ``--full`` is the scene as written
+(8 x 16 elements, 512 Gauss points, 24 steps). Cells at pressures other than the shipped
+cell's 0.2 MPa are generated from the same seed (same disk sizes) at that pressure and
+cached in ``DIR/packings/``. A run that was interrupted resumes from its checkpoint; a finished one
+is not run again.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tomllib
+from pathlib import Path
+
+EXAMPLES = ("biaxial",)
+REDUCED = {"nx": 1, "ny": 2, "steps": 12}
+
+
+def scene_path(name: str) -> Path:
+    """The packaged scene file of an example."""
+    return Path(__file__).resolve().parent / "data" / "scenes" / f"{name}.toml"
+
+
+def add_arguments(p):
+    p.add_argument("name", choices=EXAMPLES, help="which example")
+    p.add_argument("--full", action="store_true",
+                   help="the paper's size (8 x 16 elements, 24 steps) instead of the reduced "
+                        "1 x 2 elements, 12 steps")
+    p.add_argument("--pressures", default="0.2,0.3,0.4",
+                   help="confining pressures, MPa, comma-separated (default 0.2,0.3,0.4)")
+    p.add_argument("--disks", type=int, default=200,
+                   help="disks per cell (default 200: the shipped cell; other sizes are "
+                        "generated)")
+    p.add_argument("--out", default=None, help="output folder (default out/<name>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _pressures(text):
+    try:
+        ps = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--pressures must be numbers in MPa separated by commas, got {text!r}") \
+            from None
+    if not ps or any(not p > 0 for p in ps):
+        raise ValueError(f"--pressures must be positive (MPa), got {text!r}")
+    return ps
+
+
+def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
+    """The biaxial scene as a dict: confining pressure (MPa) on both sides, the packing
+    file (or "default"), full or reduced size; ``size`` = (nx, ny, steps) overrides."""
+    data = tomllib.loads(scene_path("biaxial").read_text())
+    data["cells"]["packing"] = packing
+    for ld in data["pressure"]:
+        ld["p_MPa"] = float(pressure)
+    data["run"]["title"] = f"biaxial {pressure:g} MPa" + ("" if full else " (reduced)")
+    if size is None and not full:
+        size = (REDUCED["nx"], REDUCED["ny"], REDUCED["steps"])
+    if size is not None:
+        n_full = data["path"]["steps"]
+        data["mesh"]["nx"], data["mesh"]["ny"], data["path"]["steps"] = (int(v) for v in size)
+        scale = data["path"]["steps"] / n_full
+        data["run"]["render_steps"] = sorted({max(1, round(s * scale))
+                                              for s in data["run"]["render_steps"]})
+    return data
+
+
+def _packing_for(pressure: float, folder: Path, log, n_disks: int = 200) -> str:
+    """"default" for the shipped cell (200 disks, 0.2 MPa), else a cell of n_disks generated
+    at that pressure from seed 1 (cached in ``folder``). (Re-jamming the shipped cell at
+    the higher pressure would keep its fabric, but small re-jammed cells miss the
+    generator's |Sigma12|/p <= 1 % criterion.)"""
+    from taichi_gem.packing import read_packing, write_packing
+
+    if abs(pressure - 0.2) < 1e-12 and n_disks == 200:
+        return "default"
+    path = folder / f"rve{n_disks}_p{pressure:g}.csv"
+    if path.is_file():
+        read_packing(path)  # a damaged cache fails here, with its name
+        return str(path.resolve())
+    from taichi_gem import generate
+
+    log(f"generating a {n_disks}-disk cell at {pressure:g} MPa (seed 1) -> {path}")
+    pk, report = generate.generate(n_disks, pressure, 50.0, seed=1)
+    meta = report.as_meta()
+    meta["generator"] = "taichi-gem example"
+    write_packing(path, pk, **meta)
+    return str(path.resolve())
+
+
+def run_biaxial(out, pressures, full=False, progress=None, log=print, n_disks=200,
+                size=None) -> list[Path]:
+    """Run the biaxial example for each pressure; returns the run folders.
+
+    ``n_disks``: disks per cell (200: the shipped cell at 0.2 MPa); ``size``: (nx, ny,
+    load steps) instead of the full or reduced size.
+    """
+    from taichi_gem.cmd_run import run_scene
+    from taichi_gem.figures import plot_specimen_curves, specimen_curves
+    from taichi_gem.scene import parse_scene
+
+    out = Path(out)
+    folders, curves = [], []
+    for p in pressures:
+        packing = _packing_for(p, out / "packings", log, n_disks)
+        data = biaxial_scene(p, packing, full, size)
+        run_dir = out / f"p{p:g}"
+        scene = parse_scene(data, f"biaxial ({p:g} MPa)", Path.cwd())
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "scene.json").write_text(json.dumps(data, indent=2) + "\n")
+        status = _status(run_dir)
+        if status != "finished":
+            resume = (run_dir / "checkpoint.npz").is_file()
+            log(f"biaxial {p:g} MPa: {'resuming' if resume else 'running'} into {run_dir}")
+            summary = run_scene(scene, run_dir, resume=resume, progress=progress)
+            if summary.status != "finished":
+                raise RuntimeError(f"biaxial {p:g} MPa: {summary.message}")
+        else:
+            log(f"biaxial {p:g} MPa: finished earlier in {run_dir}")
+        folders.append(run_dir)
+        curves.append((f"{p:g} MPa", specimen_curves(run_dir)))
+    plot_specimen_curves(curves, out / "figures" / "fig10_specimen_curves.png")
+    return folders
+
+
+def _status(run_dir: Path) -> str:
+    try:
+        return json.loads((run_dir / "run.json").read_text()).get("status", "")
+    except (OSError, ValueError):
+        return ""
+
+
+def run(args) -> int:
+    import taichi_gem
+
+    pressures = _pressures(args.pressures)
+    if args.disks < 2:
+        raise ValueError(f"--disks must be >= 2, got {args.disks}")
+    out = Path(args.out) if args.out else Path("out") / args.name
+    taichi_gem.init(arch=args.arch, precision=args.precision)
+    try:
+        folders = run_biaxial(out, pressures, full=args.full, progress=not args.no_progress,
+                              n_disks=args.disks)
+    except RuntimeError as exc:
+        print(f"taichi-gem example: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"example {args.name}: {len(folders)} runs in {out}; pictures in {out / 'figures'} "
+          f"(Fig. 10) and " + ", ".join(str(f / "figures") for f in folders))
+    return 0

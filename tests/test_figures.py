@@ -1,0 +1,198 @@
+"""Renders and figures (taichi_gem.render, taichi_gem.figures, probes of taichi-gem run):
+the geometry drawn is checked in numpy, the PNGs for content, the specimen curves against
+elasticity."""
+
+import math
+
+import numpy as np
+import pytest
+
+from taichi_gem import render
+
+
+def _ink(path, dark=0.8):
+    """Fraction of pixels darker than ``dark`` (grey level, 1 = white), and the image's
+    grey-level spread."""
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(path)[..., :3]
+    grey = img.mean(axis=2)
+    return float(np.mean(grey < dark)), float(grey.std())
+
+
+def _snapshot(n=4, N=None):
+    """A square lattice of n x n unit disks (r = 0.5 mm) with horizontal and vertical
+    contacts; N: normal forces of the contacts (default 1 N each)."""
+    H = np.eye(2) * n
+    s = np.array([[(i + 0.5) / n, (j + 0.5) / n] for j in range(n) for i in range(n)])
+    ci, cj, l = [], [], []
+    for j in range(n):
+        for i in range(n):
+            a = j * n + i
+            ci += [a, a]
+            cj += [j * n + (i + 1) % n, ((j + 1) % n) * n + i]
+            l += [[1.0, 0.0], [0.0, 1.0]]
+    m = len(ci)
+    return {"H": H, "s": s, "r": np.full(n * n, 0.5), "theta": np.zeros(n * n),
+            "ci": np.array(ci), "cj": np.array(cj), "l": np.array(l),
+            "N": np.ones(m) if N is None else np.asarray(N, dtype=float),
+            "T": np.zeros(m), "status": np.ones(m, int), "bond": np.zeros(m, int),
+            "cracks": np.zeros((0, 6))}
+
+
+def test_force_network_bars_have_widths_proportional_to_force():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 10, (30, 2))
+    ci = rng.integers(0, 30, 40)
+    l = rng.uniform(-1, 1, (40, 2))
+    N = rng.uniform(-0.5, 2.0, 40)
+    pts, faces, w, keep = render.force_network(x, ci, l, N, width_max=0.3)
+    assert np.array_equal(keep, np.nonzero(N > 0)[0]), "only compressed contacts are drawn"
+    assert w.max() == pytest.approx(0.3) and np.allclose(w / N[keep], 0.3 / N[keep].max())
+    quads = pts[:, :2].reshape(-1, 4, 2)
+    e1 = quads[:, 1] - quads[:, 0]
+    e2 = quads[:, 3] - quads[:, 0]
+    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    assert np.allclose(area, w * np.linalg.norm(l[keep], axis=1), rtol=1e-12)
+    mid = quads.mean(axis=1)
+    assert np.allclose(mid, x[ci[keep]] + 0.5 * l[keep]), "bars run along the branch vectors"
+
+
+def test_force_render_ink_grows_with_the_forces(tmp_path):
+    """Same lattice: every contact at the largest force vs all but one at 5 % of it; the
+    first render carries clearly more black."""
+    strong = render.render_forces(_snapshot(), tmp_path / "strong.png", size=(400, 400))
+    N = np.full(32, 0.05)
+    N[0] = 1.0
+    weak = render.render_forces(_snapshot(N=N), tmp_path / "weak.png", size=(400, 400))
+    (ink_s, spread_s), (ink_w, _) = _ink(strong, 0.3), _ink(weak, 0.3)  # black bars
+    assert spread_s > 0.1, "blank render"
+    assert ink_s > 3.0 * ink_w, f"black {ink_s:.3f} (uniform forces) vs {ink_w:.3f} (weak)"
+
+
+def test_motion_increment_is_the_non_affine_part():
+    a = _snapshot()
+    b = {k: np.array(v, copy=True) for k, v in a.items()}
+    b["H"] = a["H"] @ np.array([[1.01, 0.0], [0.0, 0.98]])  # affine: no arrows
+    b["s"][3] += [0.01, 0.0]
+    b["theta"][5] = 0.2
+    du, dth = render.motion_increment(a, b)
+    assert np.allclose(du[3], b["H"] @ [0.01, 0.0]) and np.abs(np.delete(du, 3, 0)).max() == 0
+    assert dth[5] == 0.2 and np.count_nonzero(dth) == 1
+
+
+SCENE = """
+[run]
+title = "hex-biaxial"
+render_steps = [1, 2]
+magnify = 20.0
+
+[mesh]
+kind = "rectangle"
+width_mm = 1.0
+height_mm = 2.0
+nx = 1
+ny = 2
+
+[cells]
+packing = "hexagonal"
+hex_nx = 4
+hex_ny = 4
+kn_N_per_mm = 50.0
+kt_N_per_mm = 35.0
+cn_MPa = 0.5
+ct_MPa = 0.5
+bonds = "initial"
+
+[solver]
+rtol = 1e-8
+
+[path]
+waypoints = [1.0]
+steps = 2
+
+[[displacement]]
+set = "bottom"
+component = "y"
+
+[[displacement]]
+set = "bottom"
+component = "x"
+
+[[displacement]]
+set = "top"
+component = "x"
+
+[[displacement]]
+set = "top"
+component = "y"
+value_mm = -0.01
+
+[[probe]]
+name = "A"
+x_mm = 0.5
+y_mm = 1.0
+"""
+
+
+def test_run_writes_every_promised_figure(ti_runtime, tmp_path, capsys):
+    """A bonded hexagonal specimen compressed by 0.5 %: figures of both render steps exist
+    and are not blank; the specimen curve lies between the uniaxial-stress and the
+    constrained modulus of the hexagonal lattice, lambda + 2 mu = (sqrt 3 / 4)(3 kn + kt)."""
+    from taichi_gem.cli import main
+    from taichi_gem.figures import make_figures
+    from taichi_gem.probes import read_snapshot
+
+    scene = tmp_path / "s.toml"
+    scene.write_text(SCENE)
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
+    assert "pictures in" in capsys.readouterr().out
+    fig = out / "figures"
+    names = ["specimen_curves.png"] + [
+        f"{kind}_step_0000{s}.png" for s in (1, 2)
+        for kind in ("field_eps_vol", "field_dev_strain", "probe_A_forces", "probe_A_motion",
+                     "probe_A_cracks")]
+    for name in names:
+        assert (fig / name).is_file(), f"missing {name}: {sorted(p.name for p in fig.iterdir())}"
+        ink, spread = _ink(fig / name)
+        assert ink > 0.02 and spread > 0.05, f"{name} looks blank (ink {ink}, spread {spread})"
+    snap = read_snapshot(out / "probes" / "A" / "step_00002.npz")
+    assert snap["step"] == 2 and snap["N"].shape == snap["ci"].shape and len(snap["r"]) == 16
+
+    rows = np.loadtxt(fig / "specimen_curves.csv", delimiter=",", skiprows=1)
+    eps, q = rows[1:, 2], rows[1:, 4]
+    assert np.allclose(eps, [0.0025, 0.005]), eps
+    kn, kt = 50.0, 35.0
+    lam, mu = math.sqrt(3) / 4 * (kn - kt), math.sqrt(3) / 4 * (kn + kt)
+    M = lam + 2 * mu
+    E_uni = M - lam**2 / M
+    assert np.all(q / eps >= E_uni * (1 - 1e-3)) and np.all(q / eps <= M), (q / eps, E_uni, M)
+    assert make_figures(out, steps=[2]), "re-plotting one step"
+    with pytest.raises(ValueError, match="not a run folder"):
+        make_figures(tmp_path)
+
+
+def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
+    """The biaxial example in miniature (1 x 2 elements, 8 Gauss points, 64-disk cells
+    generated at 0.2 and 0.4 MPa, 4 load steps to 2.4 %; two pressures keep it in CI time): every run finishes with its
+    figures, the Fig. 10 figure is written, each curve starts from q = 0 (cells in
+    equilibrium with the confinement) and the deviator is positive under compression.
+    (That the peak rises with the confinement is not asserted: with 64-disk cells it does
+    not, 0.59 / 0.56 / 0.84 MPa at 4 steps; see docs/examples.md.)"""
+    from taichi_gem.cmd_example import run_biaxial
+    from taichi_gem.figures import specimen_curves
+
+    out = tmp_path / "biaxial"
+    folders = run_biaxial(out, [0.2, 0.4], n_disks=64, size=(1, 2, 4), progress=False,
+                          log=lambda *a: None)
+    assert (out / "figures" / "fig10_specimen_curves.png").is_file()
+    for f, p in zip(folders, (0.2, 0.4)):
+        c = specimen_curves(f)
+        assert c["lateral_MPa"] == p and np.allclose(c["eps_axial"][-1], 0.024)
+        assert abs(c["q"][0]) < 1e-3 * p, f"q at step 0: {c['q'][0]}"
+        assert np.all(c["q"][1:] > 0.5 * p), f"deviator under compression {c['q']}"
+        for name in ("probe_A_forces_step_00004.png", "probe_B_motion_step_00004.png",
+                     "field_dev_strain_step_00004.png", "specimen_curves.png"):
+            assert (f / "figures" / name).is_file(), f"{f.name}: missing {name}"
+    assert _ink(out / "figures" / "fig10_specimen_curves.png")[1] > 0.05
