@@ -27,7 +27,7 @@ from taichi_gem import kernels_relax as kr
 
 DT0, DT_MAX = 0.1, 1.0  # pseudo time steps (mass = K_S diagonal blocks)
 N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99  # FIRE's published values
-CHECK_EVERY = 10  # iterations between residual checks (the neighbour lists: every step)
+CHECK_EVERY = 10  # iterations between residual checks and neighbour-list checks
 
 
 def relax(batch, cells, target, max_steps) -> np.ndarray:
@@ -61,14 +61,11 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
             if not act.any():
                 break
             if k > 0:
+                stale = solver.lists_stale(b, act)
+                if stale.any():
+                    solver.rebuild_neighbours(b, stale)
+                    solver.update_contacts(b, stale)
                 solver.prepare_operators(b, act, shift=0.0)
-        if k > 0:
-            # a disk may move max_step_fraction r per step: check the lists every step
-            stale = solver.lists_stale(b, act)
-            if stale.any():
-                solver.rebuild_neighbours(b, stale)
-                solver.update_contacts(b, stale)
-                solver.prepare_operators(b, stale, shift=0.0)
         b.set_active(act)
         kr.fire_power(b.d0, b.nd, b.active, b.Minv, b.res, v, z, b.fire_sums)
         P, vv, zz = b.fire_sums.to_numpy().astype(np.float64).T

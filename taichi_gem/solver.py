@@ -442,8 +442,13 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     """Set the step strain dE ((C,2,2) or (2,2), tensor components) and equilibrate."""
     m = batch.mask(mask).astype(bool)
     set_step(batch, dE, m)
+    sticky = kn_.ERR_LOST_CONTACT | kn_.ERR_NO_MATE  # per solve, not for ever
     batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV
-                         | kn_.ERR_STALLED | kn_.ERR_LOOSE)
+                         | kn_.ERR_STALLED | kn_.ERR_LOOSE | sticky)
+    err = batch.err.to_numpy()
+    if np.any(err[m] & sticky):
+        err[m] &= ~sticky
+        batch.err.from_numpy(err)
     return equilibrate(batch, m)
 
 
