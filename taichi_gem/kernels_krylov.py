@@ -64,6 +64,17 @@ def remove_mean_translation(
                 v[i] -= ti.Vector([m[0], m[1], 0.0])
 
 
+@ti.func
+def clamped(step, cap):
+    """step (u1, u2, r dtheta) with its translation and its r * rotation each capped at
+    cap (mm). Built by one constructor: Taichi 1.7.4 miscompiles component stores into
+    local vectors inside branches (see docs/cell_solver.md)."""
+    tr = ti.sqrt(step[0] * step[0] + step[1] * step[1])
+    st = ti.min(1.0, cap / ti.max(tr, 1e-30))
+    sw = ti.min(1.0, cap / ti.max(ti.abs(step[2]), 1e-30))
+    return ti.Vector([st * step[0], st * step[1], sw * step[2]])
+
+
 @ti.kernel
 def add_clamped(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), r: ti.types.ndarray(),
@@ -72,22 +83,13 @@ def add_clamped(
     """du_i += dx_i, each disk's translation and r*rotation capped at frac * r_i (mm)."""
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
-            # no component stores into a local vector inside a branch: Taichi 1.7.4
-            # miscompiles that pattern (see docs/cell_solver.md)
-            cap = frac * r[i]
-            step = dx[i]
-            tr = ti.sqrt(step[0] * step[0] + step[1] * step[1])
-            st = ti.min(1.0, cap / ti.max(tr, 1e-30))
-            sw = ti.min(1.0, cap / ti.max(ti.abs(step[2]), 1e-30))
-            du[i] += ti.Vector([st * step[0], st * step[1], sw * step[2]])
+            du[i] += clamped(dx[i], frac * r[i])
 
 
 # ----------------------------------------------------------------------------------
 # BiCGSTAB with its per-cell scalars on the device: st[c] = (rho, rho_prev, alpha, omega,
 # |b|, relres). A cell that converges (relres <= rtol) or breaks down clears its own
-# active flag, so the host only polls the flags: three fused launches per iteration
-# besides the two matvecs and preconditioner applications, and no per-iteration transfer
-# of scalars. (Locals are rebuilt by constructors, never component-stored in branches.)
+# active flag, so the host only polls the flags: no per-iteration transfer of scalars. (Locals are rebuilt by constructors, never component-stored in branches.)
 
 
 @ti.func
@@ -122,90 +124,10 @@ def bicg_init(
                 active[c] = 0
 
 
-@ti.kernel
-def bicg_dir(
-    d_cell: ti.types.ndarray(), active: ti.types.ndarray(), st: ti.types.ndarray(),
-    r: ti.types.ndarray(), v: ti.types.ndarray(), p: ti.types.ndarray(),
-):
-    """p = r + beta (p - omega v), beta = (rho / rho_prev) (alpha / omega)."""
-    for i in range(d_cell.shape[0]):
-        c = d_cell[i]
-        if active[c] != 0:
-            k = st[c]
-            beta = _div(k[0], k[1]) * _div(k[2], k[3])
-            p[i] = r[i] + beta * (p[i] - k[3] * v[i])
-
-
-@ti.kernel
-def bicg_half(
-    d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    rtol: float, st: ti.types.ndarray(), rhat: ti.types.ndarray(), v: ti.types.ndarray(),
-    r: ti.types.ndarray(), phat: ti.types.ndarray(), s: ti.types.ndarray(),
-    x: ti.types.ndarray(), conv: ti.types.ndarray(), iters: ti.types.ndarray(),
-):
-    """alpha = rho / (rhat . v); s = r - alpha v; x += alpha phat; stop when |s| small."""
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
-            k = st[c]
-            rv = 0.0
-            for i in range(d0[c], d0[c] + nd[c]):
-                rv += rhat[i].dot(v[i])
-            alpha = _div(k[0], rv)
-            ss = 0.0
-            for i in range(d0[c], d0[c] + nd[c]):
-                si = r[i] - alpha * v[i]
-                s[i] = si
-                x[i] += alpha * phat[i]
-                ss += si.dot(si)
-            relres = ti.sqrt(ss) / k[4]
-            st[c] = ti.Vector([k[0], k[1], alpha, k[3], k[4], relres])
-            iters[c] += 1
-            if relres <= rtol:
-                conv[c] = 1
-                active[c] = 0
-            elif rv == 0.0:
-                active[c] = 0  # breakdown
-
-
-@ti.kernel
-def bicg_full(
-    d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    rtol: float, st: ti.types.ndarray(), s: ti.types.ndarray(), t: ti.types.ndarray(),
-    z: ti.types.ndarray(), rhat: ti.types.ndarray(), x: ti.types.ndarray(),
-    r: ti.types.ndarray(), conv: ti.types.ndarray(),
-):
-    """omega = (t . s) / (t . t); x += omega z; r = s - omega t; rho_new = rhat . r."""
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
-            k = st[c]
-            tt = 0.0
-            ts = 0.0
-            for i in range(d0[c], d0[c] + nd[c]):
-                tt += t[i].dot(t[i])
-                ts += t[i].dot(s[i])
-            omega = _div(ts, tt)
-            rr = 0.0
-            rho = 0.0
-            for i in range(d0[c], d0[c] + nd[c]):
-                x[i] += omega * z[i]
-                ri = s[i] - omega * t[i]
-                r[i] = ri
-                rr += ri.dot(ri)
-                rho += rhat[i].dot(ri)
-            relres = ti.sqrt(rr) / k[4]
-            st[c] = ti.Vector([rho, k[0], k[2], omega, k[4], relres])
-            if relres <= rtol:
-                conv[c] = 1
-                active[c] = 0
-            elif rho == 0.0 or omega == 0.0:
-                active[c] = 0  # breakdown
-
-
 # ----------------------------------------------------------------------------------
 # One BiCGSTAB iteration with the exact Jacobian in two launches: each kernel's top-level
 # loops run one after the other (Taichi offloads them in order), so the preconditioner,
-# the matvec and the per-cell update share a launch. Same arithmetic as the separate
-# kernels (bitwise).
+# the matvec and the per-cell update share a launch.
 
 
 @ti.func
@@ -231,7 +153,9 @@ def bicg_kt_first(
     phat: ti.types.ndarray(), v: ti.types.ndarray(), s: ti.types.ndarray(),
     x: ti.types.ndarray(), conv: ti.types.ndarray(), iters: ti.types.ndarray(),
 ):
-    """p = r + beta (p - omega v); phat = Minv p; v = K_T phat; then :func:`bicg_half`."""
+    """p = r + beta (p - omega v), beta = (rho / rho_prev)(alpha / omega); phat = Minv p;
+    v = K_T phat; alpha = rho / (rhat . v); s = r - alpha v; x += alpha phat; a cell whose
+    |s| <= rtol |b| converges here (or breaks down when rhat . v = 0)."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -277,7 +201,8 @@ def bicg_kt_second(
     rhat: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
     conv: ti.types.ndarray(),
 ):
-    """z = Minv s; t = K_T z; then :func:`bicg_full`."""
+    """z = Minv s; t = K_T z; omega = (t . s)/(t . t); x += omega z; r = s - omega t;
+    rho_new = rhat . r; converged when |r| <= rtol |b|, broken down when rho or omega is 0."""
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
             z[i] = Minv[i] @ s[i]

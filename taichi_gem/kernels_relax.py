@@ -10,6 +10,8 @@ r * rotation of each disk capped at frac * r_i (mm).
 
 import taichi as ti
 
+from taichi_gem.kernels_krylov import clamped
+
 
 @ti.kernel
 def fire_power(
@@ -45,9 +47,4 @@ def fire_move(
             k = coef[c]
             vi = k[0] * v[i] + (k[1] + k[2]) * z[i]
             v[i] = vi
-            step = k[2] * vi
-            cap = frac * r[i]
-            tr = ti.sqrt(step[0] * step[0] + step[1] * step[1])
-            st = ti.min(1.0, cap / ti.max(tr, 1e-30))
-            sw = ti.min(1.0, cap / ti.max(ti.abs(step[2]), 1e-30))
-            du[i] += ti.Vector([st * step[0], st * step[1], sw * step[2]])
+            du[i] += clamped(k[2] * vi, frac * r[i])

@@ -129,10 +129,13 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
 def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero).
 
-    The per-cell scalars live on the device (:func:`kernels_krylov.bicg_init` and
-    friends): three fused launches per iteration besides the two matvecs and two
-    preconditioner applications; the host polls only the cells' active flags.
+    ``op`` must be the exact Jacobian (kind 'KT', the only non-symmetric operator): its
+    matvec is fused into the iteration. The per-cell scalars live on the device
+    (:func:`kernels_krylov.bicg_init`, ``bicg_kt_first``, ``bicg_kt_second``): two launches
+    per iteration; the host polls only the cells' active flags.
     """
+    if op.kind != "KT":
+        raise ValueError(f"bicgstab takes the exact Jacobian (kind 'KT'), got {op.kind!r}")
     b = batch
     w = b.work
     r, rhat, p, v, s, t, z = w["r"], w["rhat"], w["p"], w["v"], w["s"], w["t"], w["z"]
@@ -141,24 +144,13 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
     b.set_active(mask)
     kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters)
-    fused = op.kind == "KT"
     for k in range(maxit):
         if k % POLL_EVERY == 0 and not b.active.to_numpy().any():
             break
-        if fused:  # two launches per iteration
-            kk.bicg_kt_first(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
-                             b.shift, b.e_cnt, b.e_j, b.kt_J, r, rhat, p, phat, v, s, x, conv,
-                             iters)
-            kk.bicg_kt_second(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
-                              b.shift, b.e_cnt, b.e_j, b.kt_J, s, z, t, rhat, x, r, conv)
-            continue
-        kk.bicg_dir(b.d_cell, b.active, st, r, v, p)
-        kk.precondition(b.d_cell, b.active, b.Minv, p, phat)
-        op.apply(phat, v)
-        kk.bicg_half(b.d0, b.nd, b.active, rtol, st, rhat, v, r, phat, s, x, conv, iters)
-        kk.precondition(b.d_cell, b.active, b.Minv, s, z)
-        op.apply(z, t)
-        kk.bicg_full(b.d0, b.nd, b.active, rtol, st, s, t, z, rhat, x, r, conv)
+        kk.bicg_kt_first(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
+                         b.shift, b.e_cnt, b.e_j, b.kt_J, r, rhat, p, phat, v, s, x, conv, iters)
+        kk.bicg_kt_second(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
+                          b.shift, b.e_cnt, b.e_j, b.kt_J, s, z, t, rhat, x, r, conv)
     b.set_active(mask)
     relres = b.bicg_state.to_numpy()[:, 5].astype(np.float64)
     ok = mask & (conv.to_numpy() != 0)
