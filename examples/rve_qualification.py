@@ -68,13 +68,50 @@ def _ensure_init(arch="cpu"):
             raise
 
 
-def _load_path(b, dirs, xi_targets, log, failed0=None, min_step=MIN_STEP):
+_LOOP_VARS = ("xi", "h", "failed", "n_fail", "n_sub", "n_newton", "stresses", "fabrics")
+
+
+def _save_progress(path, b, done, key, loop):
+    """Write the batch state and the loop variables after ``done`` targets (atomic)."""
+    arrays = {f"batch_{k}": v for k, v in b.state_dict().items()}
+    arrays.update({f"loop_{k}": np.asarray(loop[k]) for k in _LOOP_VARS})
+    arrays.update(done=np.array(done), key=np.array(key))
+    tmp = Path(str(path) + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    tmp.replace(path)
+
+
+def _load_progress(path, b, key):
+    """Restore a :func:`_save_progress` file into ``b``; (done, loop) or None when absent.
+
+    A file written for another study (``key``: models, xi targets, disk counts) is ignored.
+    """
+    if path is None or not Path(path).exists():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        if str(z["key"]) != key:
+            return None
+        b.load_state({k[6:]: z[k] for k in z.files if k.startswith("batch_")})
+        loop = {k: z[f"loop_{k}"] for k in _LOOP_VARS}
+        done = int(z["done"])
+    loop["stresses"] = list(loop["stresses"])
+    loop["fabrics"] = list(loop["fabrics"])
+    return done, loop
+
+
+def _load_path(b, dirs, xi_targets, log, failed0=None, min_step=MIN_STEP,
+               progress=None, key=""):
     """Drive every cell c along xi * dirs[c] to each target in xi_targets.
 
     Cells advance with their own sub-steps (start DXI; halved for a cell whose step did not
     converge, doubled back after a success); a target is reached by every cell before any
     moves on. Returns stresses (T, C, 2, 2) at the targets, the per-cell count of failed
     sub-steps, of sub-steps, of Newton iterations, and a failure mask.
+
+    progress: a path; after every target the batch state and the loop variables are
+    written there, and a run that finds the file (same ``key``) resumes after the last
+    target it holds, bitwise as if never stopped.
     """
     C = b.C
     xi = np.zeros(C)
@@ -84,7 +121,15 @@ def _load_path(b, dirs, xi_targets, log, failed0=None, min_step=MIN_STEP):
     n_sub = np.zeros(C, dtype=int)
     n_newton = np.zeros(C, dtype=int)
     stresses, fabrics = [], []
-    for target in xi_targets:
+    start = 0
+    resumed = _load_progress(progress, b, key)
+    if resumed is not None:
+        start, loop = resumed
+        xi, h, failed = loop["xi"].copy(), loop["h"].copy(), loop["failed"].copy()
+        n_fail, n_sub, n_newton = (loop[k].copy() for k in ("n_fail", "n_sub", "n_newton"))
+        stresses, fabrics = loop["stresses"], loop["fabrics"]
+        log(f"  resumed after |xi| = {xi_targets[start - 1]:.4f} from {progress}")
+    for target in xi_targets[start:]:
         while True:
             todo = (~failed) & (xi < target - 1e-12)
             if not todo.any():
@@ -114,11 +159,19 @@ def _load_path(b, dirs, xi_targets, log, failed0=None, min_step=MIN_STEP):
         fabrics.append(b.fabric_tensor())
         log(f"  |xi| = {target:.4f}: sub-steps so far {int(n_sub.sum())}, "
             f"failed {int(n_fail.sum())}")
+        if progress is not None:
+            _save_progress(progress, b, len(stresses), key, dict(
+                xi=xi, h=h, failed=failed, n_fail=n_fail, n_sub=n_sub, n_newton=n_newton,
+                stresses=stresses, fabrics=fabrics))
     return np.array(stresses), np.array(fabrics), n_fail, n_sub, n_newton, failed
 
 
-def run(reduced: bool = False, arch: str = "cpu", log=print) -> dict:
-    """Prepare the cells, load them, and return the results (plain lists, JSON-able)."""
+def run(reduced: bool = False, arch: str = "cpu", log=print, progress=None) -> dict:
+    """Prepare the cells, load them, and return the results (plain lists, JSON-able).
+
+    progress: optional path of a progress file (see :func:`_load_path`): a killed run
+    started again with the same file resumes at the last |xi| target it reached.
+    """
     _ensure_init(arch)
     from taichi_gem import generate, packing
     from taichi_gem.batch import CellBatch
@@ -162,7 +215,8 @@ def run(reduced: bool = False, arch: str = "cpu", log=print) -> dict:
     t0 = time.perf_counter()
     S, F, n_fail, n_sub, n_newton, failed = _load_path(
         b, dirs, xi_targets, log, init_failed,
-        MIN_STEP_REDUCED if reduced else MIN_STEP)
+        MIN_STEP_REDUCED if reduced else MIN_STEP, progress=progress,
+        key=json.dumps([[m[0] for m in models], xi_targets, [int(p.n) for p in packs]]))
     timings["loading_s"] = time.perf_counter() - t0
     log(f"loading: {n_steps} steps x {2 * M} cells in {timings['loading_s']:.1f} s")
 
@@ -362,7 +416,9 @@ def main(argv=None):
             print(f"wrote {f}")
         return 0
     t0 = time.perf_counter()
-    res = run(reduced=args.reduced, arch=args.arch)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    res = run(reduced=args.reduced, arch=args.arch,
+              progress=Path(args.out) / "progress.npz")
     res["timings_s"]["total_s"] = time.perf_counter() - t0
     files = render(res, args.out)
     print(f"total {res['timings_s']['total_s']:.1f} s")

@@ -84,3 +84,39 @@ def test_indicators(study):
                      f"{res['reference_model'][-1]}")
     assert np.all(Sdim[:, 0] == 0.0)
     assert math.isfinite(Siso[-1, 0]) and Siso[-1, 0] < 0.05
+
+
+def test_loading_resumes_bitwise_from_its_progress_file(ti_runtime, tmp_path):
+    """A study killed after some |xi| targets and started again with the same progress
+    file ends with the same stresses, bit for bit, as one that never stopped."""
+    from taichi_gem import generate, packing
+    from taichi_gem.batch import CellBatch
+    from taichi_gem.params import ContactParams, SolverSettings
+
+    mod = _load_example()
+    pk = packing.read_packing(generate.default_packing_path())
+    dirs = np.zeros((2, 2, 2))
+    dirs[0, 0, 0] = dirs[1, 1, 1] = 1.0
+    targets = [1e-3, 2e-3, 3e-3]
+
+    def batch():
+        b = CellBatch([pk, pk], ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
+                      SolverSettings(tol_eq=1e-6))
+        assert all(b.solve(np.zeros((2, 2))).converged)
+        b.commit()
+        return b
+
+    quiet = lambda *a: None  # noqa: E731
+    S_ref = mod._load_path(batch(), dirs, targets, quiet)[0]
+    prog = tmp_path / "progress.npz"
+    mod._load_path(batch(), dirs, targets[:2], quiet, progress=prog, key="k")  # "killed"
+    lines = []
+    S, _, _, n_sub, _, failed = mod._load_path(batch(), dirs, targets, lines.append,
+                                               progress=prog, key="k")
+    assert any("resumed after |xi| = 0.0020" in s for s in lines)
+    assert not failed.any() and n_sub.min() >= 3
+    np.testing.assert_array_equal(S, S_ref)
+    # a progress file of another study (other key) is not used
+    lines.clear()
+    mod._load_path(batch(), dirs, targets[:1], lines.append, progress=prog, key="other")
+    assert not any("resumed" in s for s in lines)
