@@ -8,8 +8,16 @@ its figures, and draws the three specimen curves on one figure (Fig. 10) into
 points) and 12 load steps, a few minutes on two cores; ``--full`` is the scene as written
 (8 x 16 elements, 512 Gauss points, 24 steps). Cells at pressures other than the shipped
 cell's 0.2 MPa are generated from the same seed (same disk sizes) at that pressure and
-cached in ``DIR/packings/``. A run that was interrupted resumes from its checkpoint; a finished one
-is not run again.
+cached in ``DIR/packings/``.
+
+``taichi-gem example bending [--full] [--out DIR]`` runs the cohesive beam of paper 4.3
+(scene ``taichi_gem/data/scenes/bending.toml``, also ``examples/bending.toml``): loading
+by a displacement of the right face, then unloading to zero load; the figures (load
+curve, Fig. 17; deviatoric strain and stress, Fig. 18; crack maps at A and B, Fig. 19) go
+to ``DIR/figures/``. Without ``--full`` the mesh is reduced to 4 x 1 elements (16 Gauss
+points), about a minute on two cores.
+
+A run that was interrupted resumes from its checkpoint; a finished one is not run again.
 """
 
 from __future__ import annotations
@@ -19,8 +27,9 @@ import sys
 import tomllib
 from pathlib import Path
 
-EXAMPLES = ("biaxial",)
+EXAMPLES = ("biaxial", "bending")
 REDUCED = {"nx": 1, "ny": 2, "steps": 12}
+REDUCED_BENDING = {"nx": 4, "ny": 1}  # the load steps stay: the curve needs them
 
 
 def scene_path(name: str) -> Path:
@@ -31,13 +40,15 @@ def scene_path(name: str) -> Path:
 def add_arguments(p):
     p.add_argument("name", choices=EXAMPLES, help="which example")
     p.add_argument("--full", action="store_true",
-                   help="the paper's size (8 x 16 elements, 24 steps) instead of the reduced "
-                        "1 x 2 elements, 12 steps")
-    p.add_argument("--pressures", default="0.2,0.3,0.4",
-                   help="confining pressures, MPa, comma-separated (default 0.2,0.3,0.4)")
-    p.add_argument("--disks", type=int, default=200,
-                   help="disks per cell (default 200: the shipped cell; other sizes are "
-                        "generated)")
+                   help="the paper's size (biaxial: 8 x 16 elements, 24 steps instead of the "
+                        "reduced 1 x 2 elements, 12 steps; bending: 16 x 4 elements instead "
+                        "of 4 x 1)")
+    p.add_argument("--pressures", default=None,
+                   help="biaxial only: confining pressures, MPa, comma-separated (default "
+                        "0.2,0.3,0.4)")
+    p.add_argument("--disks", type=int, default=None,
+                   help="biaxial only: disks per cell (default 200: the shipped cell; other "
+                        "sizes are generated)")
     p.add_argument("--out", default=None, help="output folder (default out/<name>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -130,6 +141,42 @@ def run_biaxial(out, pressures, full=False, progress=None, log=print, n_disks=20
     return folders
 
 
+def bending_scene(full: bool, size=None) -> dict:
+    """The bending scene as a dict (packing path absolute); reduced to 4 x 1 elements
+    unless ``full``; ``size`` = (nx, ny) overrides."""
+    data = tomllib.loads(scene_path("bending").read_text())
+    data["cells"]["packing"] = str((scene_path("bending").parent
+                                    / data["cells"]["packing"]).resolve())
+    if size is None and not full:
+        size = (REDUCED_BENDING["nx"], REDUCED_BENDING["ny"])
+    if size is not None:
+        data["mesh"]["nx"], data["mesh"]["ny"] = (int(v) for v in size)
+        data["run"]["title"] = "bending (reduced)"
+    return data
+
+
+def run_bending(out, full=False, progress=None, log=print, size=None) -> Path:
+    """Run the bending example (loading, then unloading to zero load) into ``out``;
+    resumes an interrupted run, skips a finished one. Returns the run folder."""
+    from taichi_gem.cmd_run import run_scene
+    from taichi_gem.scene import parse_scene
+
+    out = Path(out)
+    data = bending_scene(full, size)
+    scene = parse_scene(data, "bending", Path.cwd())
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scene.json").write_text(json.dumps(data, indent=2) + "\n")
+    if _status(out) == "finished":
+        log(f"bending: finished earlier in {out}")
+        return out
+    resume = (out / "checkpoint.npz").is_file()
+    log(f"bending: {'resuming' if resume else 'running'} into {out}")
+    summary = run_scene(scene, out, resume=resume, progress=progress)
+    if summary.status != "finished":
+        raise RuntimeError(f"bending: {summary.message}")
+    return out
+
+
 def _status(run_dir: Path) -> str:
     try:
         return json.loads((run_dir / "run.json").read_text()).get("status", "")
@@ -140,14 +187,27 @@ def _status(run_dir: Path) -> str:
 def run(args) -> int:
     import taichi_gem
 
-    pressures = _pressures(args.pressures)
-    if args.disks < 2:
-        raise ValueError(f"--disks must be >= 2, got {args.disks}")
     out = Path(args.out) if args.out else Path("out") / args.name
+    if args.name == "bending":
+        for opt, v in (("--pressures", args.pressures), ("--disks", args.disks)):
+            if v is not None:
+                raise ValueError(f"{opt} is for the biaxial example only")
+        taichi_gem.init(arch=args.arch, precision=args.precision)
+        try:
+            folder = run_bending(out, full=args.full, progress=not args.no_progress)
+        except RuntimeError as exc:
+            print(f"taichi-gem example: error: {exc}", file=sys.stderr)
+            return 1
+        print(f"example bending: wrote {folder}; pictures in {folder / 'figures'}")
+        return 0
+    pressures = _pressures(args.pressures or "0.2,0.3,0.4")
+    n_disks = 200 if args.disks is None else args.disks
+    if n_disks < 2:
+        raise ValueError(f"--disks must be >= 2, got {n_disks}")
     taichi_gem.init(arch=args.arch, precision=args.precision)
     try:
         folders = run_biaxial(out, pressures, full=args.full, progress=not args.no_progress,
-                              n_disks=args.disks)
+                              n_disks=n_disks)
     except RuntimeError as exc:
         print(f"taichi-gem example: error: {exc}", file=sys.stderr)
         return 1

@@ -88,6 +88,10 @@ def build_problem(scene) -> Problem:
             n = [x for x in scene.loads if x.kind == ld.kind].index(ld) + 1
             raise ValueError(f"{src}: [[{ld.kind}]] #{n} set = {ld.set!r}: the mesh has no "
                              f"edge set of that name (it has {sorted(mesh.edge_sets)})")
+    un = scene.path.unload
+    if un is not None and not any(bc.set == un and bc.value_mm != 0 for bc in scene.displacements):
+        raise ValueError(f"{src}: [path] unload = {un!r}: needs a [[displacement]] on that node "
+                         "set with value_mm != 0 (its reaction is the load brought back to zero)")
     quad = quadrature(mesh)
     params = ContactParams(kn=cs.kn_N_per_mm, kt=cs.kt_N_per_mm, phi_deg=cs.phi_deg,
                            cn=cs.cn_MPa, ct=cs.ct_MPa)
@@ -188,6 +192,14 @@ def _write_histories(out: Path, problem, hist: History) -> None:
 
 
 # --------------------------------------------------------------------------- the run
+def _load_set(scene) -> str | None:
+    """The node set whose reaction is the run's load parameter: ``[path] unload``, else the
+    first set with a non-zero prescribed displacement (None: load control only)."""
+    if scene.path.unload is not None:
+        return scene.path.unload
+    return next((bc.set for bc in scene.displacements if bc.value_mm != 0), None)
+
+
 @dataclass(frozen=True)
 class RunSummary:
     """What :func:`run_scene` did: status is ``finished``, ``stopped`` or ``failed``."""
@@ -229,6 +241,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     from taichi_gem.fe2 import CoupledError, advance, equilibrate_initial, step_record
     from taichi_gem.output import SeriesWriter
     from taichi_gem.probes import cell_snapshot, nearest_gauss_point, write_snapshot
+    from taichi_gem.unloading import UnloadingError, next_factor
 
     out = Path(out)
     sv, rs = scene.solver, scene.run
@@ -242,17 +255,21 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     problem = build_problem(scene)
     mesh, quad, material, loading = problem.mesh, problem.quad, problem.material, problem.loading
     factors = problem.factors
+    unload = scene.path.unload
     out.mkdir(parents=True, exist_ok=True)
     writer = SeriesWriter(out, mesh, quad, gauss=rs.gauss_output)
     gxy = quad.x.reshape(-1, 2)
     probes = {p.name: nearest_gauss_point(gxy, p.x_mm, p.y_mm) for p in scene.probes}
     info = {"scene": str(Path(scene.source).resolve()), "fingerprint": scene.fingerprint,
             "n_gp": int(mesh.n_gp), "n_disks": int(material.batch.n),
-            "load_steps": len(factors) - 1,
+            "load_steps": len(factors) - 1, "unload": unload,
             "probes": {k: {"gp": g, "x_mm": float(gxy[g, 0]), "y_mm": float(gxy[g, 1])}
                        for k, g in probes.items()},
-            "title": rs.title, "render_steps": list(rs.render_steps), "magnify": rs.magnify}
-    if all(s_ in mesh.node_sets for s_ in ("top", "bottom", "left", "right")):
+            "title": rs.title, "render_steps": list(rs.render_steps), "magnify": rs.magnify,
+            "render_fields": list(rs.render_fields), "load_set": _load_set(scene)}
+    top_y = any(bc.set == "top" and bc.component == 1 and bc.value_mm != 0
+                for bc in scene.displacements)
+    if top_y and all(s_ in mesh.node_sets for s_ in ("top", "bottom", "left", "right")):
         lo, hi = mesh.nodes.min(axis=0), mesh.nodes.max(axis=0)
         side = [ld.p_MPa for ld in scene.loads
                 if ld.kind == "pressure" and ld.set in ("left", "right") and ld.follow == "constant"]
@@ -262,13 +279,31 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         info.update(arch=runtime.arch, resolved_arch=runtime.resolved_arch,
                     precision=runtime.precision)
 
+    def next_target(k, hist):
+        """Load factor of step k, or None when the path is done (UnloadingError)."""
+        if k < len(factors):
+            return float(factors[k])
+        if unload is None:
+            return None
+        rows = np.asarray(hist.load, dtype=np.float64)
+        c = len(LOAD_COLUMNS) + 4 * problem.sets.index(unload) + 2
+        return next_factor(rows[:, 1], rows[:, c:c + 2], len(factors) - 1,
+                           scene.path.unload_steps, scene.path.zero_load_tol)
+
+    def is_last(k, hist):
+        try:
+            return next_target(k + 1, hist) is None
+        except UnloadingError:
+            return True  # the next call to next_target reports it
+
     def commit_outputs(k, lam, result, state, rec, hist):
+        """Append the histories, write the step if due; True when it was the last step."""
         hist.load.append(_load_row(problem, k, lam, state.u, result.reactions))
         hist.react.extend(_reaction_rows(problem, k, lam, result.reactions))
         hist.conv.append([rec.step, rec.load_factor, rec.substeps, rec.bisections,
                           rec.iterations, rec.residual, rec.reference, rec.cell_iterations,
                           rec.wall_s, rec.cell_s])
-        last = k == len(factors) - 1
+        last = is_last(k, hist)
         if k % rs.output_every == 0 or last:
             counts = material.batch.contact_counts()
             writer.write(k, state.u, state.strain, state.stress,
@@ -279,6 +314,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                 write_snapshot(out / "probes" / name / f"step_{k:05d}.npz",
                                cell_snapshot(material.batch, g), gp=g, step=k, load_factor=lam)
         _write_histories(out, problem, hist)
+        return last
 
     def checkpoint(k, lam, state, hist):
         save_checkpoint(ckpt_path, step=k, load_factor=lam, state=state,
@@ -310,47 +346,55 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         checkpoint(0, 0.0, state, hist)
         k0, lam = 0, 0.0
     status("running", k0, lam)
-    n_total = len(factors) - 1
+    n_total = len(factors) - 1 + (scene.path.unload_steps if unload else 0)  # planned
     bar = tqdm(total=n_total, initial=k0, desc=rs.title or Path(scene.source).stem,
                unit="step", file=sys.stderr, disable=(not sys.stderr.isatty()) if progress is None
                else not progress, dynamic_ncols=True)
     done, k = 0, k0
     try:
-        for k in range(k0 + 1, n_total + 1):
+        while True:
+            try:
+                target = next_target(k + 1, hist)
+            except UnloadingError as exc:
+                status("failed", k, lam, str(exc))
+                return RunSummary("failed", done, k, lam, str(exc), out)
+            if target is None:
+                break
+            k += 1
             t0 = time.perf_counter()
             c0 = material.stats.cell_s
             subs = []
             try:
-                pr = advance(mesh, material, loading, state, lam, factors[k], quad=quad,
+                pr = advance(mesh, material, loading, state, lam, target, quad=quad,
                              max_bisections=sv.max_bisections, grow=sv.grow, step=k,
                              on_substep=lambda f, r: subs.append(r), **newton)
             except CoupledError as exc:
                 status("failed", k - 1, lam, str(exc))
                 return RunSummary("failed", done, k - 1, lam, str(exc), out)
-            state, lam = pr.state, float(factors[k])
+            state, lam = pr.state, target
             rec = step_record(k, lam, subs, pr.bisections, material,
                               time.perf_counter() - t0, material.stats.cell_s - c0)
-            commit_outputs(k, lam, pr.results[-1], state, rec, hist)
+            last = commit_outputs(k, lam, pr.results[-1], state, rec, hist)
             done += 1
             stop = stop_after is not None and done >= stop_after
-            if k % rs.checkpoint_every == 0 or k == n_total or stop:
+            if k % rs.checkpoint_every == 0 or last or stop:
                 checkpoint(k, lam, state, hist)
             bar.set_postfix_str(f"step {k} lambda={lam:.4g} newton={rec.iterations} "
                                 f"|R|={rec.residual:.2e}N sub={rec.substeps} "
                                 f"cells={rec.cell_s:.1f}s", refresh=False)
             bar.update(1)
-            if stop and k < n_total:
+            if stop and not last:
                 msg = f"stopped after {done} load steps at step {k}; continue with --resume"
                 status("stopped", k, lam, msg)
                 return RunSummary("stopped", done, k, lam, msg, out)
     finally:
         bar.close()
-    status("finished", n_total, lam)
+    status("finished", k, lam)
     if rs.figures:
         from taichi_gem.figures import make_figures
 
         make_figures(out)
-    return RunSummary("finished", done, n_total, lam, "", out)
+    return RunSummary("finished", done, k, lam, "", out)
 
 
 def run(args) -> int:

@@ -428,7 +428,7 @@ def equilibrate_initial(mesh, material, loading: Callable[[float], Loads], *,
     loads = loading(0.0)
     res, ref = initial_imbalance(mesh, quad, state, loads, thickness)
     mean_f = float(np.abs(external_force(mesh, quad, loads, thickness)).sum())
-    scale = max(ref, mean_f, 1e-300)
+    scale = max(ref, mean_f, imbalance_floor(mesh, material), 1e-300)
     rel = res / scale if res > 1e-12 * max(scale, 1.0) else 0.0
     if rel > imbalance_tol:
         s0 = np.mean(getattr(material, "stress0", state.stress), axis=0)
@@ -560,6 +560,21 @@ def force_floor(mesh, material) -> float:
         return 0.0
     eps = float(np.finfo(batch.npf).eps)
     return 100 * eps * float(np.max(batch.kn_np)) * float(np.ptp(mesh.nodes, axis=0).max())
+
+
+IMBALANCE_STRAIN = 1e-6  # the stress floor of the step-0 check, as a strain times kn
+
+
+def imbalance_floor(mesh, material) -> float:
+    """Force scale below which a step-0 imbalance is not a missing load, N: the boundary
+    force ``1e-6 kn_max L`` of a stress of 1e-6 times the contact stiffness (N/mm of
+    thickness, i.e. MPa mm) over the mesh size L. A stress-free bonded cell (the bending
+    example) keeps a rounding stress of ~1e-6 of its preparation pressure: far below this;
+    a prestress of 0.2 MPa without its confining pressure is far above."""
+    batch = getattr(material, "batch", None)
+    if batch is None:
+        return 0.0
+    return IMBALANCE_STRAIN * float(np.max(batch.kn_np)) * float(np.ptp(mesh.nodes, axis=0).max())
 
 
 def with_force_floor(mesh, material, newton: dict) -> dict:

@@ -11,14 +11,17 @@
   -(u_y(top) - u_y(bottom)) / height (compression positive), eps_vol =
   (u_y(top) - u_y(bottom)) / height + (u_x(right) - u_x(left)) / width (dilatancy
   positive).
-* ``field_<name>_step_NNNNN.png``: volumetric strain and deviatoric-strain norm on the
-  deformed mesh at each render step (Figs. 11-13), one colour scale for all steps.
+* ``load_curve.png`` (and ``.csv``), for any other run with a displacement-controlled set:
+  the load parameter |R| on that set against its displacement (Fig. 17).
+* ``field_<name>_step_NNNNN.png``: the ``[run] render_fields`` (default volumetric strain
+  and deviatoric-strain norm) on the deformed mesh at each render step (Figs. 11-13, 18),
+  one colour scale per field for all steps.
 * ``probe_<name>_{forces,motion,cracks}_step_NNNNN.png``: the probe cells (Figs. 14, 15,
   19); motion is the increment since the previous written step; cracks only for cells
   with bonds.
 
-The render steps are the scene's ``[run] render_steps`` that were written, or the last
-written step.
+The render steps are the scene's ``[run] render_steps`` that were written (-1: the last
+written step), or the last written step.
 """
 
 from __future__ import annotations
@@ -57,6 +60,48 @@ def specimen_curves(out) -> dict | None:
     return {"step": d["step"], "load_factor": d["load_factor"], "eps_axial": -ey,
             "sigma_axial": s_ax, "q": s_ax - lateral, "eps_vol": ey + ex,
             "lateral_MPa": lateral}
+
+
+def load_curve(out) -> dict | None:
+    """Load parameter against displacement of the run's load set (paper Fig. 17).
+
+    The load set is ``run.json`` ``load_set`` (``[path] unload``, else the first set with a
+    prescribed non-zero displacement); load = |R|, the norm of the summed reaction on the
+    set (N per mm of thickness); displacement = |u|, the norm of the set's mean
+    displacement (mm). None when the run has no load set.
+    """
+    out = Path(out)
+    info = json.loads((out / "run.json").read_text())
+    name = info.get("load_set")
+    d = _read_csv(out / "load_displacement.csv")
+    if not name or f"{name}_Rx_N" not in d:
+        return None
+    R = np.hypot(d[f"{name}_Rx_N"], d[f"{name}_Ry_N"])
+    u = np.hypot(d[f"{name}_ux_mm"], d[f"{name}_uy_mm"])
+    return {"step": d["step"], "load_factor": d["load_factor"], "u": u, "load": R,
+            "set": name}
+
+
+def plot_load_curve(c, path, title=""):
+    """|R| against |u| with the load steps numbered (:func:`load_curve`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    ax.plot(c["u"], c["load"], "o-", ms=3)
+    for k, x, y in zip(c["step"], c["u"], c["load"]):
+        ax.annotate(str(int(k)), (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    ax.set(xlabel=f"displacement |u| of {c['set']} (mm)",
+           ylabel=f"load parameter |R| on {c['set']} (N/mm)", title=title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def plot_specimen_curves(runs, path):
@@ -104,7 +149,8 @@ def make_figures(out, steps=None) -> list[Path]:
     if not written:
         raise ValueError(f"{out}: the run wrote no load step yet")
     want = list(steps) if steps else list(info.get("render_steps") or [])
-    stages = [s for s in want if s in written] or [written[-1]]
+    want = [written[-1] if s == -1 else s for s in want]  # -1: the last written step
+    stages = sorted({s for s in want if s in written}) or [written[-1]]
     fig = out / "figures"
     paths = []
     curves = specimen_curves(out)
@@ -117,8 +163,18 @@ def make_figures(out, steps=None) -> list[Path]:
         write_csv(fig / "specimen_curves.csv", keys,
                   [[int(r[0])] + [float(v) for v in r[1:]]
                    for r in np.column_stack([curves[k] for k in keys])])
+    else:
+        lc = load_curve(out)
+        if lc is not None:
+            paths.append(plot_load_curve(lc, fig / "load_curve.png", info.get("title") or ""))
+            from taichi_gem.output import write_csv
+
+            keys = ("step", "load_factor", "u", "load")
+            write_csv(fig / "load_curve.csv", keys,
+                      [[int(r[0])] + [float(v) for v in r[1:]]
+                       for r in np.column_stack([lc[k] for k in keys])])
     magnify = float(info.get("magnify", 1.0))
-    for field in ("eps_vol", "dev_strain"):
+    for field in info.get("render_fields") or ("eps_vol", "dev_strain"):
         clim = _field_range(out, stages, field)
         for s in stages:
             paths.append(render.render_field(

@@ -69,6 +69,7 @@ class RunSpec:
     figures: bool = True
     render_steps: tuple = ()
     magnify: float = 1.0
+    render_fields: tuple = ("eps_vol", "dev_strain")
 
 
 @dataclass(frozen=True)
@@ -129,10 +130,20 @@ class SolverSpec:
 
 @dataclass(frozen=True)
 class PathSpec:
-    """``[path]``: waypoints of the load factor after the start at 0, steps per segment."""
+    """``[path]``: waypoints of the load factor after the start at 0, steps per segment.
+
+    With ``unload`` (a node set carrying a ``[[displacement]]``), the path goes on after the
+    last waypoint, lowering the factor until the reaction on that set vanishes
+    (``|R| <= zero_load_tol |R_peak|``), in steps of at most ``|last waypoint| /
+    unload_steps`` (default: the last segment's step count, i.e. the loading increment):
+    unloading to zero load under displacement control (see :mod:`taichi_gem.unloading`).
+    """
 
     waypoints: tuple
     steps: tuple
+    unload: str | None = None
+    unload_steps: int = 4
+    zero_load_tol: float = 1e-3
 
     @property
     def factors(self) -> tuple:
@@ -271,6 +282,10 @@ def _coerce(t: _Table, key, v, kind, unit):
         if not isinstance(v, bool):
             t.fail(key, v, "must be true or false", unit)
         return v
+    if kind == "strs":
+        if not isinstance(v, list) or not v or not all(isinstance(x, str) and x for x in v):
+            t.fail(key, v, "must be a list of one or more strings", unit)
+        return tuple(v)
     if kind.startswith("floats"):
         n = int(kind[6:]) if kind[6:] else None
         if (not isinstance(v, list) or (n is not None and len(v) != n) or not v
@@ -289,6 +304,7 @@ def _choice(t: _Table, key, options, default=...):
 
 _pos = (lambda v: v > 0, "must be > 0")
 _nonneg = (lambda v: v >= 0, "must be >= 0")
+FIELD_NAMES = ("eps_vol", "dev_strain", "dev_stress", "mean_stress")  # scalar output fields
 
 
 # --------------------------------------------------------------------------- tables
@@ -302,9 +318,13 @@ def _run(source, data) -> RunSpec:
         figures=t.get("figures", "bool", True),
         render_steps=tuple(int(v) for v in t.get(
             "render_steps", "floats", (), "load steps",
-            check=lambda v: all(x == int(x) and x >= 0 for x in v),
-            problem="must be load-step numbers (integers >= 0)")),
+            check=lambda v: all(x == int(x) and x >= -1 for x in v),
+            problem="must be load-step numbers (integers >= 0; -1 is the last step)")),
         magnify=t.get("magnify", "float", 1.0, "", *_pos),
+        render_fields=tuple(t.get(
+            "render_fields", "strs", ("eps_vol", "dev_strain"), "(Gauss-point fields)",
+            check=lambda v: len(v) > 0 and all(x in FIELD_NAMES for x in v),
+            problem=f"must name fields of {', '.join(FIELD_NAMES)}")),
     )
     t.done()
     return spec
@@ -428,8 +448,16 @@ def _path(source, data) -> PathSpec:
         t.fail("steps", raw, "must be an integer or a list of integers", "load steps")
     if min(steps) < 1:
         t.fail("steps", raw, "every segment needs >= 1 load step", "load steps")
+    unload = t.get("unload", "str", None, "(node set)")
+    n_un = t.get("unload_steps", "int", steps[-1], "load steps", check=lambda v: v >= 1,
+                 problem="must be >= 1")
+    tol = t.get("zero_load_tol", "float", 1e-3, "(fraction of the peak reaction)",
+                check=lambda v: 0 < v < 1, problem="must lie in (0, 1)")
+    if unload is not None and way[-1] == 0.0:
+        t.fail("waypoints", list(way), "the last waypoint is 0: there is no load to unload "
+               "(unload = ... starts from the last waypoint)", "load factors")
     t.done()
-    return PathSpec(tuple(way), steps)
+    return PathSpec(tuple(way), steps, unload, n_un, tol)
 
 
 def _sets(source, name, items, build):

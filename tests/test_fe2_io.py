@@ -95,6 +95,14 @@ BAD = [
     ("[solver]", "[solver]\nmax_bisections = -1", r"max_bisections = -1 halvings"),
     ("[run]", "[runs]", r"unknown table or key 'runs'"),
     ('packing = "hexagonal"', 'packing = "missing.csv"', r"packing = 'missing.csv'.*no such"),
+    ("steps = [2, 2]", 'steps = [2, 2]\nunload = "top"',
+     r"\[path\] waypoints = \[1, 0\] load factors: the last waypoint is 0"),
+    ("steps = [2, 2]", "steps = [2, 2]\nunload_steps = 0", r"unload_steps = 0 load steps: must be"),
+    ("steps = [2, 2]", "steps = [2, 2]\nzero_load_tol = 1.5", r"zero_load_tol = 1.5 .*\(0, 1\)"),
+    ('title = "tiny"', "render_steps = [-2]", r"render_steps = \[-2\] load steps: must be"),
+    ('title = "tiny"', 'render_fields = ["stress"]',
+     r"render_fields = \['stress'\] \(Gauss-point fields\): must name fields of eps_vol"),
+    ('title = "tiny"', "render_fields = [1]", r"render_fields = \[1\].*list of one or more str"),
 ]
 
 
