@@ -48,10 +48,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+VECTOR_OPTIONS = ("--strain",)  # options whose value may start with a minus sign
+
+
+def _glue_negative_values(argv):
+    """``--strain -1,0,0`` -> ``--strain=-1,0,0``: argparse would read a value that starts
+    with '-' and is not a plain number as an option."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        nxt = argv[i + 1] if i + 1 < len(argv) else ""
+        if a in VECTOR_OPTIONS and len(nxt) > 1 and nxt[0] == "-" and (nxt[1].isdigit()
+                                                                         or nxt[1] == "."):
+            out.append(f"{a}={nxt}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     """Entry point of the ``taichi-gem`` console script."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(_glue_negative_values(argv))
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

@@ -5,10 +5,10 @@ biaxial test of paper 4.2 (scene ``taichi_gem/data/scenes/biaxial.toml``, also
 ``examples/biaxial.toml``) once per confining pressure, each in ``DIR/p<pressure>/`` with
 its figures, and draws the three specimen curves on one figure (Fig. 10) into
 ``DIR/figures/``. Without ``--full`` the mesh is reduced to 1 x 2 elements (8 Gauss
-points) and 12 load steps, a few minutes on two cores; ``--full`` is the scene as written
-(8 x 16 elements, 512 Gauss points, 24 steps). Cells at pressures other than the shipped
-cell's 0.2 MPa are generated from the same seed (same disk sizes) at that pressure and
-cached in ``DIR/packings/``.
+points), the cells to 64 disks and the path to 12 load steps, a few minutes on two cores;
+``--full`` is the scene as written (8 x 16 elements, 512 Gauss points, 200-disk cells, 24
+steps). The cell at 0.3 and 0.4 MPa is the 0.2 MPa cell compressed isotropically to that
+pressure (same assembly), cached in ``DIR/packings/``.
 
 ``taichi-gem example bending [--full] [--out DIR]`` runs the cohesive beam of paper 4.3
 (scene ``taichi_gem/data/scenes/bending.toml``, also ``examples/bending.toml``): loading
@@ -28,7 +28,7 @@ import tomllib
 from pathlib import Path
 
 EXAMPLES = ("biaxial", "bending")
-REDUCED = {"nx": 1, "ny": 2, "steps": 12}
+REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64}  # a few minutes for three pressures
 REDUCED_BENDING = {"nx": 4, "ny": 1}  # the load steps stay: the curve needs them
 
 
@@ -47,8 +47,8 @@ def add_arguments(p):
                    help="biaxial only: confining pressures, MPa, comma-separated (default "
                         "0.2,0.3,0.4)")
     p.add_argument("--disks", type=int, default=None,
-                   help="biaxial only: disks per cell (default 200: the shipped cell; other "
-                        "sizes are generated)")
+                   help="biaxial only: disks per cell (default 64 reduced, 200 with --full: "
+                        "the shipped cell; other sizes are generated from seed 1)")
     p.add_argument("--out", default=None, help="output folder (default out/<name>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -84,11 +84,17 @@ def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
 
 
 def _packing_for(pressure: float, folder: Path, log, n_disks: int = 200) -> str:
-    """"default" for the shipped cell (200 disks, 0.2 MPa), else a cell of n_disks generated
-    at that pressure from seed 1 (cached in ``folder``). (Re-jamming the shipped cell at
-    the higher pressure would keep its fabric, but small re-jammed cells miss the
-    generator's |Sigma12|/p <= 1 % criterion.)"""
+    """The cell of the example at a confining pressure (MPa): "default" for the shipped
+    cell (200 disks, 0.2 MPa); otherwise the 0.2 MPa cell of n_disks (the shipped one, or
+    one generated from seed 1) brought to the pressure by a frictionless isotropic
+    compression (:func:`taichi_gem.rve.compress_isotropically`), cached in
+    ``folder``. Every pressure thus has the same assembly and fabric, the confinement is
+    the only difference (fresh random cells per pressure differed in peak deviator more
+    than the pressure made them: 0.59 / 0.56 / 0.84 MPa at 0.2 / 0.3 / 0.4 with 64 disks)."""
+    from taichi_gem import generate
     from taichi_gem.packing import read_packing, write_packing
+    from taichi_gem.params import ContactParams
+    from taichi_gem.rve import compress_isotropically
 
     if abs(pressure - 0.2) < 1e-12 and n_disks == 200:
         return "default"
@@ -96,23 +102,43 @@ def _packing_for(pressure: float, folder: Path, log, n_disks: int = 200) -> str:
     if path.is_file():
         read_packing(path)  # a damaged cache fails here, with its name
         return str(path.resolve())
-    from taichi_gem import generate
-
-    log(f"generating a {n_disks}-disk cell at {pressure:g} MPa (seed 1) -> {path}")
-    pk, report = generate.generate(n_disks, pressure, 50.0, seed=1)
-    meta = report.as_meta()
-    meta["generator"] = "taichi-gem example"
-    write_packing(path, pk, **meta)
+    folder.mkdir(parents=True, exist_ok=True)
+    if n_disks == 200:
+        base = read_packing(generate.default_packing_path())
+    else:
+        base_path = folder / f"rve{n_disks}_p0.2.csv"
+        if base_path.is_file():
+            base = read_packing(base_path)
+        else:
+            log(f"generating a {n_disks}-disk cell at 0.2 MPa (seed 1) -> {base_path}")
+            base, report = generate.generate(n_disks, 0.2, 50.0, seed=1)
+            meta = report.as_meta()
+            meta["generator"] = "taichi-gem example"
+            write_packing(base_path, base, **meta)
+            base = read_packing(base_path)
+        if abs(pressure - 0.2) < 1e-12:
+            return str(base_path.resolve())
+    log(f"compressing the {n_disks}-disk 0.2 MPa cell isotropically to {pressure:g} MPa "
+        f"-> {path}")
+    # frictionless, like the generator: friction starts from zero tangential forces
+    pk, rep = compress_isotropically(base, pressure, ContactParams(kn=50.0, kt=35.0,
+                                                                   phi_deg=0.0))
+    keep = ("sizes", "n", "kn_N_per_mm", "seed", "generator", "pressure_MPa", "prepared")
+    meta = {k: pk.meta[k] for k in keep if k in pk.meta}  # the base's other measures are stale
+    meta["deviator_over_p"] = f"{rep['deviator']:.3g}"
+    write_packing(path, type(pk)(pk.x, pk.r, pk.cell, meta))
     return str(path.resolve())
 
 
-def run_biaxial(out, pressures, full=False, progress=None, log=print, n_disks=200,
+def run_biaxial(out, pressures, full=False, progress=None, log=print, n_disks=None,
                 size=None) -> list[Path]:
     """Run the biaxial example for each pressure; returns the run folders.
 
-    ``n_disks``: disks per cell (200: the shipped cell at 0.2 MPa); ``size``: (nx, ny,
-    load steps) instead of the full or reduced size.
+    ``n_disks``: disks per cell (default 200 with ``full``, else 64; 200 is the shipped
+    cell at 0.2 MPa); ``size``: (nx, ny, load steps) instead of the full or reduced size.
     """
+    if n_disks is None:
+        n_disks = 200 if full else REDUCED["disks"]
     from taichi_gem.cmd_run import run_scene
     from taichi_gem.figures import plot_specimen_curves, specimen_curves
     from taichi_gem.scene import parse_scene
@@ -201,7 +227,7 @@ def run(args) -> int:
         print(f"example bending: wrote {folder}; pictures in {folder / 'figures'}")
         return 0
     pressures = _pressures(args.pressures or "0.2,0.3,0.4")
-    n_disks = 200 if args.disks is None else args.disks
+    n_disks = args.disks if args.disks is not None else (200 if args.full else REDUCED["disks"])
     if n_disks < 2:
         raise ValueError(f"--disks must be >= 2, got {n_disks}")
     taichi_gem.init(arch=args.arch, precision=args.precision)

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 SPECIMEN_SETS = ("top", "bottom", "left", "right")
+NORM_FIELDS = ("dev_strain", "dev_stress")  # non-negative by definition
 
 
 def _read_csv(path) -> dict:
@@ -211,6 +212,8 @@ def _field_range(out, stages, field):
         m = meshio.read(Path(out) / "fields" / f"step_{s:05d}.vtu")
         v = m.point_data[f"{field}_nodal"]
         lo, hi = min(lo, float(v.min())), max(hi, float(v.max()))
+    if field in NORM_FIELDS:  # the nodal extrapolation of a norm can dip below 0
+        lo = max(lo, 0.0)
     if not hi > lo:
         hi = lo + max(abs(lo), 1e-12)
     return (lo, hi)

@@ -192,5 +192,6 @@ def render_field(vtu_path, field: str, path, magnify: float = 1.0, title: str = 
     pl.set_background("white")
     pl.add_mesh(m.extract_all_edges(), color="#b0b0b0", line_width=1)
     pl.add_mesh(warped, scalars=name, cmap="viridis", show_edges=True, edge_color="#404040",
-                clim=clim, scalar_bar_args={"title": field, "color": "black"})
+                clim=clim, scalar_bar_args={"title": field + "\n", "color": "black",
+                                                "n_labels": 4, "fmt": "%.3g"})
     return _finish(pl, path, title)

@@ -138,3 +138,98 @@ def write_tangent(path, C) -> None:
     with open(path, "w") as fh:
         for row in np.asarray(C):
             fh.write(",".join(repr(float(v)) for v in row) + "\n")
+
+
+def compress_isotropically(packing: Packing, pressure: float, params: ContactParams,
+                           settings: SolverSettings | None = None, *, tol: float = 2e-3,
+                           max_step: float = 5e-4, max_steps: int = 200) -> tuple:
+    """The same assembly brought to a higher (or lower) isotropic pressure by a strain
+    E = diag(e1, e2) under the full frictional contact law, as a consolidation stage
+    does: e1, e2 are steered with the tangent so that S11 = S22 = -pressure.
+
+    The pressure dependence of the biaxial example uses it: cells at 0.3 and 0.4 MPa that
+    keep the 0.2 MPa cell's assembly, so that the confinement is the only difference
+    (fresh random cells per pressure differ in fabric as much as in pressure at 64 disks).
+
+    Give it a frictionless law (``phi_deg = 0``), as the generator prepares packings: a
+    packing file holds no tangential forces, so the state written is then exactly an
+    equilibrium of any frictional law too. After a frictional compression a batch built
+    from the file re-settles without its tangential history (measured: 0.3 MPa became
+    0.2966 MPa with a 0.5 % deviator on the shipped cell).
+
+    Parameters
+    ----------
+    packing : Packing
+        Starting cell (equilibrated by the first solve).
+    pressure : float
+        Target p = -(S11 + S22) / 2, MPa (> 0).
+    params, settings
+        Contact law and solver settings of the compression.
+    tol : float
+        Stop when |S11 + pressure| and |S22 + pressure| are <= tol * pressure.
+    max_step : float
+        Largest |e1|, |e2| per step; each step aims at the target with the current
+        tangent (a Newton step on (S11, S22)).
+
+    Returns
+    -------
+    (Packing, dict)
+        The compressed packing (its positions and cell; the contacts' tangential history is
+        not part of a packing file, so a batch built from it re-equilibrates without it)
+        and a report: pressure, strain (L1 / L1_0 - 1 and L2 / L2_0 - 1 of the cell),
+        steps, deviator |S11 - S22| / 2p.
+
+    Raises
+    ------
+    RveError
+        A compression step that does not converge even after halving it 6 times.
+    """
+    if not pressure > 0:
+        raise ValueError(f"pressure must be > 0 MPa, got {pressure!r}")
+    current, rep = _steer(packing, pressure, params, settings, tol, max_step, max_steps)
+    current.meta["prepared"] = (f"isotropic compression e=({rep['strain'][0]:.6g} "
+                                f"{rep['strain'][1]:.6g}) from "
+                                f"{packing.meta.get('pressure_MPa', '?')} MPa, phi = "
+                                f"{params.phi_deg:g} deg")
+    return current, rep
+
+
+def _steer(packing, pressure, params, settings, tol, max_step, max_steps):
+    """The steering loop of :func:`compress_isotropically`."""
+    from taichi_gem.batch import CellBatch
+
+    b = CellBatch([packing], params, settings or SolverSettings())
+    rep = b.solve(np.zeros((2, 2)))
+    if not rep.all_converged:
+        raise RveError(f"the packing does not equilibrate (residual {rep.residual[0]:.2e})")
+    b.commit()
+    steps = 0
+    J = b.tangent()[0][:2, :2]  # d(S11, S22) / d(E11, E22), then Broyden updates
+    miss_prev = e = None
+    while True:
+        S = b.stress()[0]
+        p = -0.5 * (S[0, 0] + S[1, 1])
+        miss = np.array([S[0, 0], S[1, 1]]) + pressure  # S11 = S22 = -pressure wanted
+        if np.abs(miss).max() <= tol * pressure:
+            break
+        if steps >= max_steps:
+            raise RveError(f"isotropic compression: S11, S22 = {S[0, 0]:.4g}, {S[1, 1]:.4g} "
+                           f"MPa after {steps} steps (target {-pressure:g})")
+        if e is not None:  # the measured response corrects the Jacobian (rearrangements
+            # make the step response softer than the tangent, most in the deviator)
+            J = J + np.outer(miss - miss_prev - J @ e, e) / float(e @ e)
+        e = np.linalg.solve(J, -miss)
+        e *= min(1.0, max_step / max(np.abs(e).max(), 1e-300))
+        miss_prev = miss
+        _advance(b, np.diag(e), 6, steps)
+        steps += 1
+    H = b.H0_np[0]
+    x = b.positions()
+    Lc = np.array([H[0, 0], H[1, 1]])
+    e_total = Lc / packing.cell - 1.0  # H grows by products (1 + e) per step
+    x = np.mod(x, Lc)
+    meta = dict(packing.meta)
+    meta.update(pressure_MPa=repr(float(p)))
+    report = {"pressure": float(p), "strain": e_total.tolist(), "steps": steps,
+              "deviator": float(abs(S[0, 0] - S[1, 1]) / (2 * p))}
+    return Packing(x, packing.r, Lc, meta), report

@@ -95,3 +95,44 @@ def test_console_script_runs_without_traceback(tmp_path):
                         "--strain", "1,0,0", "--to", "1e-3", "--out", str(tmp_path / "o.csv")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "no such packing file" in r.stderr
+
+
+def test_a_compressive_strain_may_be_written_with_a_leading_minus():
+    """``--strain -1,0,0`` (what a user types for compression) is the value of --strain,
+    not an unknown option."""
+    from taichi_gem.cli import _glue_negative_values, build_parser
+
+    argv = _glue_negative_values(["rve", "p.csv", "--strain", "-1,0,-.5", "--to", "0.01",
+                                  "--steps", "2", "--out", "c.csv"])
+    args = build_parser().parse_args(argv)
+    assert args.strain == "-1,0,-.5" and args.xi == 0.01
+    assert _glue_negative_values(["rve", "--strain", "-x"]) == ["rve", "--strain", "-x"]
+
+
+def test_isotropic_compression_keeps_the_assembly_and_reaches_the_pressure(ti_runtime):
+    """The shipped 0.2 MPa cell compressed to 0.3 MPa, frictionless: the
+    pressure is met to the tolerance, the radii and disk order are kept (the same
+    assembly), the cell shrank by the strain reported, and a batch built from the written
+    packing re-equilibrates under the frictional law to S11 = S22 = -0.3 MPa within the
+    tolerance (frictionless: there is no tangential history to lose)."""
+    from taichi_gem.batch import CellBatch
+    from taichi_gem.generate import default_packing_path
+    from taichi_gem.packing import read_packing
+    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.rve import compress_isotropically
+
+    pk = read_packing(default_packing_path())
+    law = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
+    out, rep = compress_isotropically(pk, 0.3, ContactParams(kn=50.0, kt=35.0, phi_deg=0.0),
+                                      tol=2e-3)
+    assert abs(rep["pressure"] - 0.3) <= 2e-3 * 0.3 and max(rep["strain"]) < 0, rep
+    assert rep["deviator"] <= 2e-3, rep
+    assert np.array_equal(out.r, pk.r)
+    np.testing.assert_allclose(out.cell, pk.cell * (1 + np.array(rep["strain"])), rtol=1e-12)
+    assert np.all((out.x >= 0) & (out.x < out.cell)), "positions wrapped into the cell"
+    b = CellBatch([out], law, SolverSettings())
+    assert b.solve(np.zeros((2, 2))).all_converged
+    S = b.stress()[0]
+    assert np.abs(np.diag(S) + 0.3).max() <= 2e-3 * 0.3, S
+    with pytest.raises(ValueError, match="pressure must be > 0"):
+        compress_isotropically(pk, 0.0, law)

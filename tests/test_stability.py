@@ -1,0 +1,160 @@
+"""Numerical stability stress tests of the cell solver (issue 6, item 4).
+
+Each case must end converged, or not converged with an error bit set and every number
+finite; none may hang (every loop in the solver is bounded) or return NaN. Rattlers, a
+cell losing all its contacts, friction 0 and 89 degrees, kt = 0 and kt = kn and one huge
+step are in tests/test_cell_solver.py; here: near-singular cells, stiffness ratios of
+1e6, steps 100x the usual, float32 on a long path, and a path of 10,000 small steps.
+"""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cells import jammed_hex
+from taichi_gem.packing import Packing, hexagonal_packing, read_packing, write_packing
+from taichi_gem.params import ContactParams, SolverSettings
+
+U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
+U12 = np.array([[0.0, 0.5], [0.5, 0.0]])
+MIXED = np.array([[1.0, 0.5], [0.5, -0.5]])  # extension, compression and shear at once
+
+
+def _batch(packings, params=ContactParams(), settings=SolverSettings(tol_eq=1e-8), **kw):
+    from taichi_gem.batch import CellBatch
+
+    return CellBatch(packings, params, settings, **kw)
+
+
+def _rve200():
+    from taichi_gem.generate import default_packing_path
+
+    return read_packing(default_packing_path())
+
+
+def _converged_or_flagged(b, rep, what):
+    assert np.all(np.isfinite(b.stress())), f"{what}: NaN stress"
+    assert np.all(np.isfinite(rep.residual)), f"{what}: NaN residual"
+    bad = ~np.asarray(rep.converged, dtype=bool)
+    assert np.all(np.asarray(rep.error)[bad] != 0), f"{what}: a failed cell without error bits"
+    return not bad.any()
+
+
+def test_near_singular_cell_at_the_jamming_threshold_fails_cleanly(ti_runtime):
+    """The shipped 200-disk cell (0.2 MPa) swollen by 0.3 %: a fifth of its contacts open
+    and the rest are close to a mechanism (K_T nearly singular; the cell must collapse to
+    a new arrangement at about 0.07 MPa). Today the solver does NOT find that equilibrium
+    in one solve (it stalls at a residual of 1e-3 .. 1e-1 of the mean contact force, see
+    docs/cell_solver.md, known limits); what must hold is a clean failure: the report
+    says not converged with error bits, every number is finite, and revert restores the
+    committed state bit for bit, so a caller can cut its step and nothing is lost. A
+    converged result must be a true equilibrium."""
+    pk = _rve200()
+    b = _batch([Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)])
+    before = b.state_dict()
+    for dE in (np.zeros((2, 2)), -5e-4 * np.eye(2)):
+        rep = b.solve(dE)
+        ok = _converged_or_flagged(b, rep, f"swollen cell, dE = {dE[0, 0]}")
+        if ok:
+            assert rep.residual[0] <= 1e-8 + b.force_noise[0] / max(b.fscale_np[0], 1e-300)
+        b.revert()
+        after = b.state_dict()
+        for k, v in before.items():
+            assert np.array_equal(np.asarray(v), np.asarray(after[k])), f"revert changed {k}"
+
+
+@pytest.mark.parametrize("params", [ContactParams(kn=50.0, kt=5e-5),
+                                    ContactParams(kn=5e7, kt=3.5e7)],
+                         ids=["kt/kn=1e-6", "kn=1e6x"])
+def test_stiffness_ratios_of_a_million(ti_runtime, params):
+    b = _batch([jammed_hex(6, 6, seed=21)], params)
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    for k in range(3):
+        rep = b.solve(-5e-4 * U22 + 5e-4 * U12)
+        assert rep.all_converged, f"{params}: step {k}: {rep}"
+        b.commit()
+    assert np.all(np.isfinite(b.stress()))
+
+
+def test_steps_100x_the_usual_end_converged_or_flagged(ti_runtime):
+    """The examples load cells in steps of ~1e-4; here 1e-2 compression and shear on the
+    200-disk frictional cell, and 1e-2 of mixed extension on a bonded one."""
+    b = _batch([_rve200()])
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    rep = b.solve(-1e-2 * U22 + 1e-2 * U12)
+    _converged_or_flagged(b, rep, "1e-2 step, frictional")
+    b = _batch([hexagonal_packing(6, 6, 0.5)],
+               ContactParams(kn=50.0, kt=35.0, phi_deg=25.0, cn=0.5, ct=0.5))
+    b.bond_initial_contacts()
+    rep = b.solve(1e-2 * MIXED)
+    _converged_or_flagged(b, rep, "1e-2 step, bonded")
+    assert b.contact_counts()[0, 2] > 0, "bonds must break at 1 % strain"
+
+
+def test_ten_thousand_small_steps_do_not_drift(ti_runtime):
+    """A bonded hexagonal cell (elastic, no slip) driven to E = 1e-3 MIXED in 10, 100,
+    1000 and 10,000 equal steps. The incremental tangential springs make the end stress
+    depend on the step size to first order (6.8e-4 relative between 1 and 1000 steps:
+    O(E) geometric terms), so the four results must follow n^-1 convergence: the 10,000-
+    step stress equals the extrapolation of the 100 -> 1000 trend to 1e-8 of |Sigma|
+    (accumulated rounding would show as a departure), and every end state re-evaluated
+    from scratch is still an equilibrium (a zero step needs no iteration)."""
+    tol_eq = 1e-10
+
+    def run(n):
+        b = _batch([hexagonal_packing(4, 4, 0.5)],
+                   ContactParams(kn=50.0, kt=35.0, phi_deg=25.0, cn=1.0, ct=1.0),
+                   SolverSettings(tol_eq=tol_eq))
+        b.bond_initial_contacts()
+        for _ in range(n):
+            rep = b.solve(1e-3 / n * MIXED)
+            assert rep.all_converged, rep
+            b.commit()
+        assert b.contact_counts()[0, 2] == 0, "no bond may break on this path"
+        S = b.stress()[0]
+        # the committed end state, re-evaluated from scratch, is an equilibrium: a zero
+        # step needs no iteration and leaves Sigma as it is
+        rep = b.solve(np.zeros((2, 2)))
+        assert rep.all_converged and rep.iterations[0] == 0, f"{n} steps: drifted off {rep}"
+        np.testing.assert_allclose(b.stress()[0], S, rtol=0, atol=1e-14 * np.abs(S).max())
+        return S
+
+    S = {n: run(n) for n in (100, 1000, 10000)}
+    scale = np.abs(S[10000]).max()
+    d1 = np.abs(S[1000] - S[100]).max() / scale
+    assert 1e-6 < d1 < 1e-4, f"the step-size effect is not first order as measured: {d1}"
+    # Sigma(n) = Sigma* + c / n: Sigma(10^4) - Sigma(10^3) = (Sigma(10^3) - Sigma(10^2)) / 10
+    pred = S[1000] + (S[1000] - S[100]) / 10.0
+    dev = np.abs(S[10000] - pred).max() / scale
+    print(f"d1 {d1:.3e} dev {dev:.3e}")
+    assert dev < 1e-8, (S[10000], pred, dev)
+
+
+def test_float32_on_a_long_path_tracks_float64(tmp_path):
+    """The 200-disk frictional cell, 40 steps of 2.5e-4 under E_V (to 1 %), in float32
+    at tol 1e-4 and in float64 at tol 1e-8 (separate processes: Taichi's precision is
+    per process). Float32 must converge at every step and its stress path stay within
+    5e-3 of the float64 one (of max |S11|; measured 2.9e-3, against 3.5e-4 for float64 at
+    the same loose tolerance: the slip history of a frictional cell amplifies the 7-digit
+    rounding, without a drift: the error is not larger at the end than midway)."""
+    from taichi_gem.generate import default_packing_path
+
+    curves = {}
+    for prec, tol_eq in (("float64", "1e-8"), ("float32", "1e-4")):
+        out = tmp_path / f"{prec}.csv"
+        r = subprocess.run([sys.executable, "-m", "taichi_gem.cli", "rve",
+                            str(default_packing_path()), "--precision", prec,
+                            "--strain", "-1,0,0", "--to", "0.01", "--steps", "40",
+                            "--tol", tol_eq, "--out", str(out)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        curves[prec] = np.genfromtxt(out, delimiter=",", names=True)
+    a, b = curves["float64"], curves["float32"]
+    assert len(a) == len(b) == 41
+    scale = np.abs(a["S11"]).max()
+    err = np.max([np.abs(a[k] - b[k]) for k in ("S11", "S22", "S12")], axis=0) / scale
+    assert np.all(np.isfinite(err)) and err.max() < 5e-3, f"float32 off float64 by {err.max():.2e}"
+    assert err[-10:].max() < 2 * err[:31].max() + 1e-4, f"float32 error drifts: {err}"
