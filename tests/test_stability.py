@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from cells import jammed_hex
-from taichi_gem.packing import Packing, hexagonal_packing, read_packing, write_packing
+from taichi_gem.packing import Packing, hexagonal_packing, read_packing
 from taichi_gem.params import ContactParams, SolverSettings
 
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
