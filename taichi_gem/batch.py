@@ -134,6 +134,8 @@ class CellBatch:
         self.step_index = 0
         self.cracks: list[np.ndarray] = []
         self._old = None
+        self._pre_restart: dict[int, dict] = {}  # cell -> its committed state before restarts
+        self._pending_cracks: dict[int, list] = {}  # cell -> cracks of its restarts
         from taichi_gem import solver
 
         all_cells = np.ones(self.C, dtype=bool)
@@ -309,11 +311,24 @@ class CellBatch:
 
     def commit(self, cells=None) -> None:
         """Accept the trial state of the (masked) cells; record broken bonds."""
+        mask = self.mask(cells).astype(bool)
+        for c in [c for c in self._pre_restart if mask[c]]:
+            del self._pre_restart[c]
+            self.cracks.extend(self._pending_cracks.pop(c, []))
+        self._fold_trial(mask, record=True)
+        self.step_index += 1
+
+    def _fold_trial(self, mask, record: bool) -> list:
+        """Fold the trial of the masked cells into their committed state (the kernel part of
+        :meth:`commit`); broken bonds go to the crack log (``record``) or are returned."""
         from taichi_gem import kernels_state as kst
 
-        mask = self.mask(cells).astype(bool)
+        n_before = len(self.cracks)
         if self.features.bonds:
             self._record_cracks(mask)
+        new = self.cracks[n_before:]
+        if not record:
+            del self.cracks[n_before:]
         self.set_active(mask)
         kst.commit_disks(self.M, self.d_cell, self.active, self.r, self.H0, self.dE, self.s,
                          self.theta, self.du, self.e_cnt, self.e_own, self.T, self.bond,
@@ -323,12 +338,66 @@ class CellBatch:
         self.dE_np[mask] = 0.0
         self.H0.from_numpy(self.H0_np.astype(self.npf))
         self.dE.from_numpy(self.dE_np.astype(self.npf))
-        self.step_index += 1
         # the trial arrays now describe the committed state as a zero step (l0 = l)
         from taichi_gem import solver
 
         solver.update_contacts(self, mask)
         solver.compute_stress(self, mask)
+        return new
+
+    # ------------------------------------------------------------------ restarts
+    _RESTART_DISK = ("s", "theta", "s_build", "e_cnt")
+    _RESTART_ENTRY = ("T0", "bond0", "cnf", "ctf", "dref", "e_j", "e_k", "e_own", "e_mate")
+
+    def restart_from_trial(self, mask) -> None:
+        """Make the current trial of the masked cells their committed state *for the rest of
+        this step* (the equilibrium restart of a stalled cell, ``solver.solve_step``): the
+        tangential springs and bond states are then measured from the current arrangement.
+        The state committed before is kept per cell, so :meth:`revert` still goes back to it
+        and :meth:`commit` records the cracks of the whole step."""
+        mask = np.asarray(mask, dtype=bool)
+        for c in np.flatnonzero(mask):
+            c = int(c)
+            if c not in self._pre_restart:
+                self._pre_restart[c] = self._cell_state(c)
+        new = self._fold_trial(mask, record=False)
+        for rows in new:
+            for c in np.unique(rows[:, 1]).astype(int):
+                self._pending_cracks.setdefault(int(c), []).append(rows[rows[:, 1] == c])
+
+    def _cell_state(self, c) -> dict:
+        sl = self.cell_slice(c)
+        n, M = self.n, self.M
+        out = {"M": M, "H0": self.H0_np[c].copy(), "H_build": self.H_build_np[c].copy()}
+        for k in self._RESTART_DISK:
+            out[k] = getattr(self, k).to_numpy()[sl].copy()
+        for k in self._RESTART_ENTRY:
+            a = getattr(self, k).to_numpy()
+            out[k] = a.reshape((M, n) + a.shape[1:])[:, sl].copy()
+        return out
+
+    def _restore_cells(self, mask) -> None:
+        """Put back the state committed before the restarts of the masked cells."""
+        n, M = self.n, self.M
+        cells = [c for c in list(self._pre_restart) if mask[c]]
+        if not cells:
+            return
+        arrays = {k: getattr(self, k).to_numpy() for k in self._RESTART_DISK + self._RESTART_ENTRY}
+        for c in cells:
+            old = self._pre_restart.pop(c)
+            self._pending_cracks.pop(c, None)
+            sl = self.cell_slice(c)
+            for k in self._RESTART_DISK:
+                arrays[k][sl] = old[k]
+            for k in self._RESTART_ENTRY:  # slot-major e = q n + i: slots q < M keep places
+                a = arrays[k].reshape((M, n) + arrays[k].shape[1:])
+                a[:, sl] = 0
+                a[: old["M"], sl] = old[k]
+            self.H0_np[c] = old["H0"]
+            self.H_build_np[c] = old["H_build"]
+        for k, a in arrays.items():
+            getattr(self, k).from_numpy(a)
+        self.H0.from_numpy(self.H0_np.astype(self.npf))
 
     def revert(self, cells=None) -> None:
         """Discard the trial state of the (masked) cells (back to the last commit)."""
@@ -336,6 +405,7 @@ class CellBatch:
         from taichi_gem import solver
 
         mask = self.mask(cells).astype(bool)
+        self._restore_cells(mask)
         self.set_active(mask)
         kst.zero_trial(self.d_cell, self.active, self.du)
         self.dE_np[mask] = 0.0
@@ -404,6 +474,8 @@ class CellBatch:
         self.H0.from_numpy(self.H0_np.astype(self.npf))
         self.dE.from_numpy(self.dE_np.astype(self.npf))
         self.step_index = int(state["step_index"])
+        self._pre_restart.clear()
+        self._pending_cracks.clear()
         self.rebuilds = int(state["rebuilds"])
         cr = np.asarray(state["cracks"])
         self.cracks = [cr] if len(cr) else []

@@ -63,6 +63,18 @@ def specimen_curves(out) -> dict | None:
             "lateral_MPa": lateral}
 
 
+def _save(fig, path) -> Path:
+    """Write a matplotlib figure as PNG (folders made), close it, return the path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def load_curve(out) -> dict | None:
     """Load parameter against displacement of the run's load set (paper Fig. 17).
 
@@ -97,12 +109,7 @@ def plot_load_curve(c, path, title=""):
     ax.set(xlabel=f"displacement |u| of {c['set']} (mm)",
            ylabel=f"load parameter |R| on {c['set']} (N/mm)", title=title)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_specimen_curves(runs, path):
@@ -124,12 +131,7 @@ def plot_specimen_curves(runs, path):
     for a in (a1, a2):
         a.grid(alpha=0.3)
         a.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def written_steps(out) -> list[int]:

@@ -117,6 +117,13 @@ class SolverSettings:
         reported stalled (0 switches the fallback off).
     relax_steps : int
         Largest number of pseudo-time steps of one relaxation.
+    max_restarts : int
+        Equilibrium restarts of a cell that still stalls (``solver.solve_step``): its
+        stalled trial becomes the reference of the rest of the step and it is solved
+        again. Off (0) by default: they let a collapsing cell (a near-jammed one) reach
+        equilibrium, but in the FE2 examples, where bisection of the macro step handles
+        the same stalls, they doubled the run time (biaxial test 116 -> 276 s, bending
+        66 -> 171 s). Turn on (e.g. 10) for single-cell paths through a collapse.
     """
 
     tol_eq: float = 1e-8
@@ -135,6 +142,7 @@ class SolverSettings:
     ptc_min: float = 1e-6
     max_relax: int = 1
     relax_steps: int = 500
+    max_restarts: int = 0
 
     def __post_init__(self):
         for name in ("tol_eq", "tol_stall", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
@@ -142,7 +150,7 @@ class SolverSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"solver setting {name} must be a positive number, got {v!r}")
-        for name in ("line_search", "max_relax"):
+        for name in ("line_search", "max_relax", "max_restarts"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"solver setting {name} must be an integer >= 0, got {v!r}")

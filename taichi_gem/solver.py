@@ -59,6 +59,7 @@ class StepReport:
     error: np.ndarray  # error bits (kernels_neighbors.ERR_*)
     rebuilds: int
     relaxation_steps: np.ndarray | None = None  # pseudo-dynamic (FIRE) steps per cell
+    restarts: np.ndarray | None = None  # equilibrium restarts per cell (solve_step)
 
     @property
     def all_converged(self) -> bool:
@@ -439,8 +440,18 @@ def equilibrate(batch, mask=None) -> StepReport:
 
 
 def solve_step(batch, dE, mask=None) -> StepReport:
-    """Set the step strain dE ((C,2,2) or (2,2), tensor components) and equilibrate."""
+    """Set the step strain dE ((C,2,2) or (2,2), tensor components) and equilibrate.
+
+    A cell that stalls (Newton and the relaxation fallback both stuck, ERR_STALLED) is
+    restarted up to ``settings.max_restarts`` times: its stalled trial becomes its
+    reference for the rest of the step (``CellBatch.restart_from_trial``: tangential
+    springs and bonds measured from the current arrangement, as an explicit DEM step would)
+    and it is equilibrated again at zero further strain. A collapse that no single Newton
+    solve finds (a near-jammed cell, a cell losing its last bonds) is followed this way in
+    a few stages; revert still returns to the state committed before the step.
+    """
     m = batch.mask(mask).astype(bool)
+    batch._restore_cells(m)  # a re-solve starts from the committed state, not a restart
     set_step(batch, dE, m)
     sticky = kn_.ERR_LOST_CONTACT | kn_.ERR_NO_MATE  # per solve, not for ever
     batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV
@@ -449,7 +460,23 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     if np.any(err[m] & sticky):
         err[m] &= ~sticky
         batch.err.from_numpy(err)
-    return equilibrate(batch, m)
+    rep = equilibrate(batch, m)
+    rep.restarts = np.zeros(batch.C, dtype=np.int64)
+    for _ in range(batch.settings.max_restarts):
+        stuck = m & ~rep.converged & ((rep.error & kn_.ERR_STALLED) != 0) \
+            & ((rep.error & kn_.ERR_NONFINITE) == 0)
+        if not stuck.any():
+            break
+        batch.restart_from_trial(stuck)
+        batch.err_np[stuck] = 0
+        again = equilibrate(batch, stuck)
+        rep.restarts[stuck] += 1
+        for k in ("converged", "residual", "error"):
+            getattr(rep, k)[stuck] = getattr(again, k)[stuck]
+        for k in ("iterations", "krylov_iterations", "relaxation_steps"):
+            getattr(rep, k)[stuck] += getattr(again, k)[stuck]
+        rep.rebuilds += again.rebuilds
+    return rep
 
 
 # --------------------------------------------------------------------------- tangent

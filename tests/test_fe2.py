@@ -187,7 +187,8 @@ def test_bisection_recovers_an_oversized_step_and_has_a_floor(ti_runtime):
 
     mesh = rectangle(1.0, 2.0, 1, 2)
     mat = cells(jammed_hex(4, 4, seed=3), mesh.n_gp,
-                settings=SolverSettings(max_newton=27, max_relax=0, tol_stall=1e-8))
+                settings=SolverSettings(max_newton=27, max_relax=0, max_restarts=0,
+                                        tol_stall=1e-8))
     loading = biaxial(mat, 0.1)
     state, _, _ = equilibrate_initial(mesh, mat, loading)
     committed, cell_stress = mat.committed_stress.copy(), mat.batch.stress_voigt()

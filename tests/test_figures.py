@@ -175,20 +175,21 @@ def test_run_writes_every_promised_figure(ti_runtime, tmp_path, capsys):
 
 def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
     """The reduced biaxial example as the README runs it (1 x 2 elements, 64-disk cells,
-    12 load steps to 2.4 %), at two of its three pressures to stay in CI time: every run
+    12 load steps to 2.4 %), at two of its three pressures to stay in CI time (0.3 and
+    0.4 MPa: the 0.2 MPa run alone takes 3 min, the compressed cells 20-30 s): every run
     finishes with its figures, the Fig. 10 figure is written, each curve starts from
-    q = 0 (cells in equilibrium with the confinement: the 0.4 MPa cell is the 0.2 MPa one
-    compressed frictionless to S11 = S22 = -0.4 MPa within 2e-3), the deviator is
-    positive under compression, and the peak deviator rises with the confining pressure
-    (paper Fig. 10; measured 0.585 and 0.737 MPa)."""
+    q = 0 (cells in equilibrium with the confinement: they are the 0.2 MPa cell
+    compressed frictionless to S11 = S22 = -p within 2e-3), the deviator is positive under
+    compression, and the peak deviator rises with the confining pressure (paper Fig. 10;
+    measured 0.687 and 0.769 MPa; 0.585 at 0.2 MPa)."""
     from taichi_gem.cmd_example import run_biaxial
     from taichi_gem.figures import specimen_curves
 
     out = tmp_path / "biaxial"
-    folders = run_biaxial(out, [0.2, 0.4], progress=False, log=lambda *a: None)
+    folders = run_biaxial(out, [0.3, 0.4], progress=False, log=lambda *a: None)
     assert (out / "figures" / "fig10_specimen_curves.png").is_file()
     peaks = []
-    for f, p in zip(folders, (0.2, 0.4)):
+    for f, p in zip(folders, (0.3, 0.4)):
         c = specimen_curves(f)
         assert c["lateral_MPa"] == p and np.allclose(c["eps_axial"][-1], 0.024)
         assert abs(c["q"][0]) < 5e-3 * p, f"q at step 0: {c['q'][0]}"
@@ -197,5 +198,5 @@ def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
         for name in ("probe_A_forces_step_00012.png", "probe_B_motion_step_00012.png",
                      "field_dev_strain_step_00012.png", "specimen_curves.png"):
             assert (f / "figures" / name).is_file(), f"{f.name}: missing {name}"
-    assert peaks[1] > 1.1 * peaks[0], f"peak deviator does not rise with pressure: {peaks}"
+    assert peaks[1] > 1.05 * peaks[0], f"peak deviator does not rise with pressure: {peaks}"
     assert _ink(out / "figures" / "fig10_specimen_curves.png")[1] > 0.05

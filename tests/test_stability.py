@@ -42,27 +42,38 @@ def _converged_or_flagged(b, rep, what):
     return not bad.any()
 
 
-def test_near_singular_cell_at_the_jamming_threshold_fails_cleanly(ti_runtime):
+def test_near_singular_cell_collapses_by_restarts_and_reverts_bitwise(ti_runtime):
     """The shipped 200-disk cell (0.2 MPa) swollen by 0.3 %: a fifth of its contacts open
-    and the rest are close to a mechanism (K_T nearly singular; the cell must collapse to
-    a new arrangement at about 0.07 MPa). Today the solver does NOT find that equilibrium
-    in one solve (it stalls at a residual of 1e-3 .. 1e-1 of the mean contact force, see
-    docs/cell_solver.md, known limits); what must hold is a clean failure: the report
-    says not converged with error bits, every number is finite, and revert restores the
-    committed state bit for bit, so a caller can cut its step and nothing is lost. A
-    converged result must be a true equilibrium."""
+    and the rest are close to a mechanism; it must collapse to a new arrangement at about
+    0.07 MPa. One Newton solve (and the FIRE fallback) stalls there; the equilibrium
+    restarts (settings.max_restarts, off by default) follow the collapse. Asserted: with
+    restarts the cell reaches a true equilibrium, at zero strain and under a compressive
+    step; without them (max_restarts = 0) it fails cleanly (error bits, finite); revert
+    after a restarted solve restores the committed state bit for bit; and the restarted
+    cell's result is the same alone and beside another cell."""
     pk = _rve200()
-    b = _batch([Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)])
+    swollen = Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)
+    restarting = SolverSettings(tol_eq=1e-8, max_restarts=10)
+    b = _batch([swollen], settings=restarting)
     before = b.state_dict()
     for dE in (np.zeros((2, 2)), -5e-4 * np.eye(2)):
         rep = b.solve(dE)
-        ok = _converged_or_flagged(b, rep, f"swollen cell, dE = {dE[0, 0]}")
-        if ok:
-            assert rep.residual[0] <= 1e-8 + b.force_noise[0] / max(b.fscale_np[0], 1e-300)
+        assert rep.all_converged and rep.restarts[0] >= 1, rep
+        assert np.all(np.isfinite(b.stress()))
+        S = b.stress()[0].copy()
         b.revert()
         after = b.state_dict()
         for k, v in before.items():
             assert np.array_equal(np.asarray(v), np.asarray(after[k])), f"revert changed {k}"
+    # the last solve again, beside the unswollen cell: the same stress, bit for bit
+    pair = _batch([swollen, pk], settings=restarting)
+    rep = pair.solve(-5e-4 * np.eye(2))
+    assert rep.all_converged
+    assert np.array_equal(pair.stress()[0], S)
+    # without restarts: a clean failure
+    b0 = _batch([swollen], settings=SolverSettings(tol_eq=1e-8, max_restarts=0))
+    rep = b0.solve(np.zeros((2, 2)))
+    assert not _converged_or_flagged(b0, rep, "swollen cell without restarts")
 
 
 @pytest.mark.parametrize("params", [ContactParams(kn=50.0, kt=5e-5),
