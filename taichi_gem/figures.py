@@ -160,22 +160,13 @@ def make_figures(out, steps=None) -> list[Path]:
     if curves is not None:
         paths.append(plot_specimen_curves([(info.get("title") or out.name, curves)],
                                           fig / "specimen_curves.png"))
-        from taichi_gem.output import write_csv
-
-        keys = ("step", "load_factor", "eps_axial", "sigma_axial", "q", "eps_vol")
-        write_csv(fig / "specimen_curves.csv", keys,
-                  [[int(r[0])] + [float(v) for v in r[1:]]
-                   for r in np.column_stack([curves[k] for k in keys])])
+        _curve_csv(fig / "specimen_curves.csv", curves,
+                   ("step", "load_factor", "eps_axial", "sigma_axial", "q", "eps_vol"))
     else:
         lc = load_curve(out)
         if lc is not None:
             paths.append(plot_load_curve(lc, fig / "load_curve.png", info.get("title") or ""))
-            from taichi_gem.output import write_csv
-
-            keys = ("step", "load_factor", "u", "load")
-            write_csv(fig / "load_curve.csv", keys,
-                      [[int(r[0])] + [float(v) for v in r[1:]]
-                       for r in np.column_stack([lc[k] for k in keys])])
+            _curve_csv(fig / "load_curve.csv", lc, ("step", "load_factor", "u", "load"))
     magnify = float(info.get("magnify", 1.0))
     for field in info.get("render_fields") or ("eps_vol", "dev_strain"):
         clim = _field_range(out, stages, field)
@@ -204,6 +195,14 @@ def make_figures(out, steps=None) -> list[Path]:
                 paths.append(render.render_cracks(
                     snap, fig / f"probe_{name}_cracks_step_{s:05d}.png", f"{tag}:"))
     return paths
+
+
+def _curve_csv(path, curves, keys) -> None:
+    """The columns ``keys`` of a curve dict as CSV (the step as an integer)."""
+    from taichi_gem.output import write_csv
+
+    write_csv(path, keys, [[int(r[0])] + [float(v) for v in r[1:]]
+                           for r in np.column_stack([curves[k] for k in keys])])
 
 
 def _field_range(out, stages, field):

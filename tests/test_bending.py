@@ -5,7 +5,7 @@ unloading to zero load, figures, and the physics the paper reports."""
 import numpy as np
 import pytest
 
-from test_figures import _ink
+from test_figures import assert_pictures
 
 
 @pytest.fixture(scope="module")
@@ -25,10 +25,7 @@ def test_every_promised_figure_is_written_and_not_blank(bending):
         f"{kind}_step_{s:05d}.png" for s in (4, 7, 10, last)
         for kind in ("field_dev_strain", "field_dev_stress", "probe_A_cracks", "probe_B_cracks",
                      "probe_A_forces")]
-    for name in names:
-        assert (fig / name).is_file(), f"missing {name}: {sorted(p.name for p in fig.iterdir())}"
-        ink, spread = _ink(fig / name)
-        assert ink > 0.02 and spread > 0.05, f"{name} looks blank (ink {ink}, spread {spread})"
+    assert_pictures(fig, names)
 
 
 def test_linear_then_jagged_loading_and_unloading_to_zero_load(bending):

@@ -20,6 +20,14 @@ def _ink(path, dark=0.8):
     return float(np.mean(grey < dark)), float(grey.std())
 
 
+def assert_pictures(fig, names):
+    """Every PNG of ``names`` exists in ``fig`` and is not blank."""
+    for name in names:
+        assert (fig / name).is_file(), f"missing {name}: {sorted(p.name for p in fig.iterdir())}"
+        ink, spread = _ink(fig / name)
+        assert ink > 0.02 and spread > 0.05, f"{name} looks blank (ink {ink}, spread {spread})"
+
+
 def _snapshot(n=4, N=None):
     """A square lattice of n x n unit disks (r = 0.5 mm) with horizontal and vertical
     contacts; N: normal forces of the contacts (default 1 N each)."""
@@ -153,10 +161,7 @@ def test_run_writes_every_promised_figure(ti_runtime, tmp_path, capsys):
         f"{kind}_step_0000{s}.png" for s in (1, 2)
         for kind in ("field_eps_vol", "field_dev_strain", "probe_A_forces", "probe_A_motion",
                      "probe_A_cracks")]
-    for name in names:
-        assert (fig / name).is_file(), f"missing {name}: {sorted(p.name for p in fig.iterdir())}"
-        ink, spread = _ink(fig / name)
-        assert ink > 0.02 and spread > 0.05, f"{name} looks blank (ink {ink}, spread {spread})"
+    assert_pictures(fig, names)
     snap = read_snapshot(out / "probes" / "A" / "step_00002.npz")
     assert snap["step"] == 2 and snap["N"].shape == snap["ci"].shape and len(snap["r"]) == 16
 
