@@ -88,7 +88,7 @@ def main(argv=None):
                  f"{int(np.asarray(r_mask.iterations)[1:].max())}"))
 
     def solve_and_tangent():
-        rep = b_off.solve(dE)
+        b_off.solve(dE)
         t0 = time.perf_counter()
         b_off.tangent()
         tt = time.perf_counter() - t0

@@ -13,8 +13,11 @@ Algorithm of one step (from the committed state ``u_n``, stress ``Sigma_n``, tan
    material's last trial is exactly the returned state. Otherwise ``u_f += du_f``.
 
 ``iterations`` counts linear solves applied to ``u`` (the predictor is the first), so a
-linear material converges in 1. A :class:`~macro.material.MaterialFailure`, a singular
-tangent, a non-finite value or ``max_iter`` iterations end the step with
+linear material converges in 1. Where the trial tangent is singular (a softening point at
+its limit, a cell whose contacts all slide in one direction), that iteration uses the
+committed tangent instead (a modified-Newton iteration: slower, but it goes on). A
+:class:`~macro.material.MaterialFailure`, a singular committed tangent too, a non-finite
+value or ``max_iter`` iterations end the step with
 ``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
 """
 
@@ -233,7 +236,7 @@ def solve_step(
     if du_f is None:
         return result(False, state, np.zeros_like(f_ext), ref, "singular committed tangent", 0)
     u[free] += du_f
-    iterations = 1
+    iterations, modified = 1, 0
     while True:
         E_step = gauss_strain(quad, u - state.u)
         trial = state
@@ -254,11 +257,17 @@ def solve_step(
             return result(False, trial, reactions, ref, "non-finite stress or tangent", iterations)
         K = assemble_stiffness(quad, trial.tangent, thickness)
         du_f = _solve(K, free, -R[free])
+        if du_f is None:  # e.g. a softening point at its limit: a modified-Newton iteration
+            du_f = _solve(assemble_stiffness(quad, state.tangent, thickness), free, -R[free])
+            modified += 1
         if du_f is None:
-            return result(False, trial, reactions, ref, "singular tangent", iterations)
+            return result(False, trial, reactions, ref,
+                          "singular tangent (the committed one too)", iterations)
         scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
         if res <= rtol * ref and np.linalg.norm(du_f) <= max(utol * scale, uatol):
             msg = f"converged in {iterations} iterations"
+            if modified:
+                msg += f" ({modified} with the committed tangent: the trial one was singular)"
             return result(True, trial, reactions, ref, msg, iterations)
         if iterations >= max_iter:
             msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
@@ -278,6 +287,7 @@ def solve_path(
     min_step: float | None = None,
     grow: float = 2.0,
     callback: Callable[[float, StepResult], None] | None = None,
+    on_floor: Callable[[], bool] | None = None,
     quad: Quadrature | None = None,
     **newton,
 ) -> PathResult:
@@ -303,6 +313,12 @@ def solve_path(
         distance to the target).
     callback : callable, optional
         ``callback(factor, result)`` after every committed sub-step (e.g. to write output).
+    on_floor : callable, optional
+        ``on_floor() -> bool``, called when a failed sub-step would have to drop below
+        ``min_step``: the last resort before giving up. True means the material can try
+        harder (e.g. :meth:`taichi_gem.fe2.CellMaterial.escalate`): the failed sub-step is
+        tried again at the same size; False (or no ``on_floor``) raises. It is called again
+        at every later floor, so it must return False once it has nothing more to try.
     quad : Quadrature, optional
     **newton
         Passed to :func:`solve_step` (``thickness``, ``rtol``, ``atol``, ``utol``, ``uatol``,
@@ -350,6 +366,8 @@ def solve_path(
                 dlam *= grow
                 continue
             material.revert()
+            if (abs(dlam) / 2 < floor or span == 0) and on_floor is not None and on_floor():
+                continue  # the material tries harder: the same sub-step again
             bisections += 1
             if abs(dlam) / 2 < floor or span == 0:
                 last_r = (f"{res.residual:.3e} N (reference {res.reference:.3e} N)"

@@ -21,7 +21,7 @@ import numpy as np
 
 LOAD_COLUMNS = ("step", "load_factor")
 CONV_COLUMNS = ("step", "load_factor", "substeps", "bisections", "newton_iterations",
-                "residual_N", "reference_N", "cell_iterations", "wall_s", "cell_s")
+                "residual_N", "reference_N", "cell_iterations", "wall_s", "cell_s", "rescues")
 REACTION_COLUMNS = ("step", "load_factor", "node", "x_mm", "y_mm", "Rx_N", "Ry_N")
 
 
@@ -95,9 +95,10 @@ def build_problem(scene) -> Problem:
     quad = quadrature(mesh)
     params = ContactParams(kn=cs.kn_N_per_mm, kt=cs.kt_N_per_mm, phi_deg=cs.phi_deg,
                            cn=cs.cn_MPa, ct=cs.ct_MPa)
-    settings = SolverSettings(tol_eq=cs.tol_eq, max_newton=cs.max_newton)
+    settings = SolverSettings(tol_eq=cs.tol_eq, max_newton=cs.max_newton, pcg_rtol=cs.pcg_rtol)
     material = make_cells(_packing(cs), mesh.n_gp, params, settings, bonds=cs.bonds,
-                          bond_spread=cs.bond_spread, seed=cs.seed)
+                          bond_spread=cs.bond_spread, seed=cs.seed,
+                          rescue_restarts=scene.solver.rescue_restarts)
     sigma0 = material.stress0.mean(axis=0)
 
     def loading(lam: float):
@@ -179,7 +180,10 @@ class History:
                 out.append([int(v) if i in ints else float(v) for i, v in enumerate(r)])
             return out
 
-        return cls(rows(d["load"], {0}), rows(d["conv"], {0, 2, 3, 4, 7}),
+        conv = np.asarray(d["conv"])
+        if conv.ndim == 2 and conv.shape[1] < len(CONV_COLUMNS):  # a run from before "rescues"
+            conv = np.pad(conv, ((0, 0), (0, len(CONV_COLUMNS) - conv.shape[1])))
+        return cls(rows(d["load"], {0}), rows(conv, {0, 2, 3, 4, 7, 10}),
                    rows(d["react"], {0, 2}), [int(s) for s in d["written"]])
 
 
@@ -302,7 +306,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         hist.react.extend(_reaction_rows(problem, k, lam, result.reactions))
         hist.conv.append([rec.step, rec.load_factor, rec.substeps, rec.bisections,
                           rec.iterations, rec.residual, rec.reference, rec.cell_iterations,
-                          rec.wall_s, rec.cell_s])
+                          rec.wall_s, rec.cell_s, rec.rescues])
         last = is_last(k, hist)
         if k % rs.output_every == 0 or last:
             counts = material.batch.contact_counts()
@@ -362,7 +366,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                 break
             k += 1
             t0 = time.perf_counter()
-            c0 = material.stats.cell_s
+            c0, r0 = material.stats.cell_s, material.stats.rescues
             subs = []
             try:
                 pr = advance(mesh, material, loading, state, lam, target, quad=quad,
@@ -373,7 +377,8 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                 return RunSummary("failed", done, k - 1, lam, str(exc), out)
             state, lam = pr.state, target
             rec = step_record(k, lam, subs, pr.bisections, material,
-                              time.perf_counter() - t0, material.stats.cell_s - c0)
+                              time.perf_counter() - t0, material.stats.cell_s - c0,
+                              rescues=material.stats.rescues - r0)
             last = commit_outputs(k, lam, pr.results[-1], state, rec, hist)
             done += 1
             stop = stop_after is not None and done >= stop_after

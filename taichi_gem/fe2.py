@@ -101,6 +101,9 @@ class CellStats:
     loose_cells : int
         Cell solves (summed over trials) accepted at ``tol_stall`` after a stall
         (error bit ``ERR_LOOSE``; see :class:`~taichi_gem.params.SolverSettings`).
+    rescues : int
+        Times :meth:`CellMaterial.escalate` switched the equilibrium restarts on because a
+        macro sub-step had failed at the bisection floor.
     """
 
     trials: int = 0
@@ -111,6 +114,7 @@ class CellStats:
     last_failure: str = ""
     tangent_warnings: int = 0
     loose_cells: int = 0
+    rescues: int = 0
 
     @property
     def cell_s(self) -> float:
@@ -129,6 +133,9 @@ class CellMaterial:
         Equilibrate every cell at zero strain and commit (default). A packing prepared at a
         confining pressure p then gives its initial stress ``Sigma0 ~ -p I`` at E = 0.
         Pass False when the batch is already committed (e.g. restored from a checkpoint).
+    rescue_restarts : int
+        Equilibrium restarts (``SolverSettings.max_restarts``) that :meth:`escalate` grants
+        the cells when a macro sub-step has failed at the bisection floor (0: no rescue).
 
     Attributes
     ----------
@@ -147,9 +154,11 @@ class CellMaterial:
         If a cell does not reach equilibrium at zero strain (names the Gauss points).
     """
 
-    def __init__(self, batch, *, prepare: bool = True):
+    def __init__(self, batch, *, prepare: bool = True, rescue_restarts: int = 10):
         self.batch = batch
         self.n_gp = int(batch.C)
+        self.rescue_restarts = int(rescue_restarts)
+        self._settings = None  # the batch's own settings while escalated
         self.stats = CellStats()
         self.last_report = None
         self._trial_stress: np.ndarray | None = None
@@ -233,6 +242,37 @@ class CellMaterial:
         self.batch.revert()
         self._trial_stress = None
 
+    # ----------------------------------------------------------------- rescue
+    def escalate(self) -> bool:
+        """The last resort of a macro sub-step at the bisection floor (``on_floor`` of
+        :func:`macro.solve_path`): give every cell ``rescue_restarts`` equilibrium
+        restarts (``solver.solve_step``), so that a cell whose arrangement collapses (a
+        buckling force chain, the last bonds of a tensile load path) is followed through
+        the collapse instead of stalling.
+
+        They are off in ordinary sub-steps because a restarted trial costs up to
+        ``rescue_restarts`` more solves, and bisection gets through most stalls more
+        cheaply (docs/cell_solver.md). Call :meth:`relax` at the end of the load step.
+
+        Returns
+        -------
+        bool
+            True if the restarts were switched on now; False if they already were (or
+            the rescue is off): the sub-step must then fail.
+        """
+        st = self.batch.settings
+        if self._settings is not None or st.max_restarts >= self.rescue_restarts:
+            return False
+        self._settings = st
+        self.batch.settings = replace(st, max_restarts=self.rescue_restarts)
+        self.stats.rescues += 1
+        return True
+
+    def relax(self) -> None:
+        """Undo :meth:`escalate` (no-op if not escalated)."""
+        if self._settings is not None:
+            self.batch.settings, self._settings = self._settings, None
+
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         """Committed state of every cell (``CellBatch.state_dict``) plus the stresses."""
@@ -261,7 +301,8 @@ class CellMaterial:
 
 
 def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
-               bond_spread: float = 0.0, seed: int = 0) -> CellMaterial:
+               bond_spread: float = 0.0, seed: int = 0,
+               rescue_restarts: int = 10) -> CellMaterial:
     """Build the batch of one cell per Gauss point and prepare it (equilibrate, bond).
 
     Parameters
@@ -281,6 +322,8 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
         Random strength factors uniform in ``[1 - s, 1 + s]`` per contact (0: all equal).
     seed : int
         Seed of those factors.
+    rescue_restarts : int
+        :attr:`CellMaterial.rescue_restarts` (restarts granted at the bisection floor).
 
     Returns
     -------
@@ -308,6 +351,7 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
         batch.bond_initial_contacts(factors=factors,
                                     zero_at_bonding=(bonds == "initial_stress_free"))
         material = CellMaterial(batch, prepare=True)
+    material.rescue_restarts = int(rescue_restarts)
     return material
 
 
@@ -382,6 +426,9 @@ class StepRecord:
         Largest cell equilibrium iteration count in the final trial.
     wall_s, cell_s : float
         Wall time of the step and the part spent in the cells, s.
+    rescues : int
+        Sub-steps of this step that needed the rescue at the bisection floor
+        (:meth:`CellMaterial.escalate`).
     """
 
     step: int
@@ -394,6 +441,7 @@ class StepRecord:
     cell_iterations: int
     wall_s: float
     cell_s: float
+    rescues: int = 0
 
 
 def equilibrate_initial(mesh, material, loading: Callable[[float], Loads], *,
@@ -463,7 +511,10 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
     Parameters
     ----------
     max_bisections : int
-        Floor of the sub-step: ``|target - start| / 2**max_bisections``.
+        Floor of the sub-step: ``|target - start| / 2**max_bisections``. A sub-step that
+        fails there gets one more try with the material's rescue
+        (:meth:`CellMaterial.escalate`: equilibrium restarts in the cells, for the rest of
+        this load step) before the step fails.
     on_substep : callable, optional
         ``on_substep(load_factor, StepResult)`` after every committed sub-step.
     step : int, optional
@@ -490,13 +541,16 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
     try:
         return solve_path(mesh, material, loading, [float(target)], state=state,
                           start=float(start), min_step=floor, grow=grow, callback=on_substep,
-                          quad=quad, **newton)
+                          on_floor=getattr(material, "escalate", None), quad=quad, **newton)
     except RuntimeError as exc:
         msg = str(exc)
         at = msg.find("failed at")
         where = f"load step {step} " if step is not None else "load step "
         raise CoupledError(f"{where}({float(start):.6g} -> {float(target):.6g}) "
                            f"{msg[at:] if at >= 0 else msg}") from None
+    finally:
+        if hasattr(material, "relax"):
+            material.relax()  # the rescue lasts one load step
 
 
 def run_path(mesh, material, loading: Callable[[float], Loads], factors: Sequence[float], *,
@@ -537,14 +591,14 @@ def run_path(mesh, material, loading: Callable[[float], Loads], factors: Sequenc
         lam = float(factors[first_step - 1]) if first_step > 0 else float(start)
     for k in range(first_step, len(factors)):
         t0 = time.perf_counter()
-        c0 = _cell_time(material)
+        c0, r0 = _cell_time(material), _rescues(material)
         subs = []
         pr = advance(mesh, material, loading, state, lam, factors[k], quad=quad,
                      max_bisections=max_bisections, grow=grow, step=k,
                      on_substep=lambda f, r: subs.append(r), **newton)
         state, lam = pr.state, float(factors[k])
         rec = step_record(k, lam, subs, pr.bisections, material, time.perf_counter() - t0,
-                          _cell_time(material) - c0)
+                          _cell_time(material) - c0, _rescues(material) - r0)
         records.append(rec)
         if on_step is not None:
             on_step(rec, pr.results[-1], state)
@@ -595,7 +649,12 @@ def _cell_time(material) -> float:
     return stats.cell_s if stats is not None else 0.0
 
 
-def step_record(k, lam, subs, bisections, material, wall, cell) -> StepRecord:
+def _rescues(material) -> int:
+    stats = getattr(material, "stats", None)
+    return stats.rescues if stats is not None else 0
+
+
+def step_record(k, lam, subs, bisections, material, wall, cell, rescues=0) -> StepRecord:
     """A :class:`StepRecord` from the committed sub-step results ``subs`` of load step k."""
     last = subs[-1]
     stats = getattr(material, "stats", None)
@@ -604,5 +663,5 @@ def step_record(k, lam, subs, bisections, material, wall, cell) -> StepRecord:
         iterations=int(sum(r.iterations for r in subs)), residual=float(last.residual),
         reference=float(last.reference),
         cell_iterations=int(stats.max_iterations) if stats is not None else 0,
-        wall_s=float(wall), cell_s=float(cell),
+        wall_s=float(wall), cell_s=float(cell), rescues=int(rescues),
     )

@@ -114,6 +114,7 @@ class CellSpec:
     seed: int = 0
     tol_eq: float = 1e-8
     max_newton: int = 200
+    pcg_rtol: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,7 @@ class SolverSpec:
     grow: float = 2.0
     max_bisections: int = 6
     initial_imbalance: float = 0.05
+    rescue_restarts: int = 10
 
 
 @dataclass(frozen=True)
@@ -406,6 +408,8 @@ def _cells(source, data, base: Path) -> CellSpec:
         tol_eq=t.get("tol_eq", "float", 1e-8, "(of the mean contact force)",
                      check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
         max_newton=t.get("max_newton", "int", 200, "iterations", *_pos),
+        pcg_rtol=t.get("pcg_rtol", "float", 0.3, "(of the Newton residual)",
+                       check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
     )
     if spec.bonds != "none" and spec.cn_MPa == 0 and spec.ct_MPa == 0:
         t.fail("bonds", spec.bonds, "needs a bond strength: cn_MPa or ct_MPa > 0")
@@ -428,6 +432,8 @@ def _solver(source, data) -> SolverSpec:
                              check=lambda v: 0 <= v <= 30, problem="must lie in [0, 30]"),
         initial_imbalance=t.get("initial_imbalance", "float", 0.05, "(of the reference force)",
                                 check=lambda v: 0 <= v <= 1, problem="must lie in [0, 1]"),
+        rescue_restarts=t.get("rescue_restarts", "int", 10, "restarts",
+                              check=lambda v: 0 <= v <= 100, problem="must lie in [0, 100]"),
     )
     t.done()
     return spec

@@ -455,7 +455,6 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime):
 def test_stalled_cell_within_tol_stall_is_accepted_and_flagged(ti_runtime):
     """A cell out of iterations is converged-with-a-flag (ERR_LOOSE) when its residual
     ratio is within tol_stall, failed otherwise; the flag is cleared by the next solve."""
-    from taichi_gem import solver
     from taichi_gem.kernels_neighbors import ERR_LOOSE, ERR_NOT_CONVERGED
 
     pk = jammed_hex(4, 4, seed=3)

@@ -101,8 +101,8 @@ def exact_grad(x):
 def body_force(x):
     A, a, p, b, q = PAR.T
     u = exact_u(x)
-    sx, cx = np.sin(a * x[:, :1] + p), np.cos(a * x[:, :1] + p)
-    sy, cy = np.sin(b * x[:, 1:] + q), np.cos(b * x[:, 1:] + q)
+    cx = np.cos(a * x[:, :1] + p)
+    cy = np.cos(b * x[:, 1:] + q)
     u_xx, u_yy, u_xy = -(a**2) * u, -(b**2) * u, A * a * b * cx * cy
     div1 = (LAM + 2 * MU) * u_xx[:, 0] + MU * u_yy[:, 0] + (LAM + MU) * u_xy[:, 1]
     div2 = (LAM + 2 * MU) * u_yy[:, 1] + MU * u_xx[:, 1] + (LAM + MU) * u_xy[:, 0]

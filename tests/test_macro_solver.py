@@ -146,6 +146,30 @@ def test_path_is_independent_of_steps_for_hyperelastic_material():
     assert [r.load_factor for r in three.results] == [0.3, 0.6, 1.0], three.results
 
 
+class SingularTrial(Cubic):
+    """Cubic, but every trial with a non-zero step returns a zero (singular) tangent."""
+
+    def trial(self, E_step):
+        stress, tangent = super().trial(E_step)
+        return stress, tangent * 0.0 if np.any(E_step != 0) else tangent
+
+
+def test_singular_trial_tangent_falls_back_to_the_committed_one():
+    """A zero trial tangent (a point at its limit) does not stop the step: those
+    iterations solve with the committed tangent (modified Newton) and reach the same
+    equilibrium as full Newton, to the tolerance."""
+    mesh, loading = sheared_block()
+    exact = solve_step(mesh, m := Cubic(mesh.n_gp, k=2e3), initial_state(mesh, m), loading(1.0),
+                       rtol=1e-10, utol=1e-10)
+    mat = SingularTrial(mesh.n_gp, k=2e3)
+    res = solve_step(mesh, mat, initial_state(mesh, mat), loading(1.0), rtol=1e-10,
+                     utol=1e-10, max_iter=60)
+    assert res.converged and "committed tangent" in res.message, res.message
+    assert res.iterations > exact.iterations, (res.iterations, exact.iterations)
+    err = np.abs(res.u - exact.u).max() / np.abs(exact.u).max()
+    assert err < 1e-8, f"modified Newton vs Newton: {err:.2e}"
+
+
 def test_solve_step_reports_failure_without_raising():
     mesh, loading = sheared_block()
     material = Fragile(mesh.n_gp, limit=1e-6)
@@ -174,6 +198,37 @@ def test_bisection_recovers_and_commits_only_converged_steps():
     err = np.abs(path.state.u - reference.u).max()
     assert err < 1e-12, f"bisected path vs one step: {err:.3e} mm"
     assert np.allclose(material.stress, reference.stress, atol=1e-12), "committed stress differs"
+
+
+def test_on_floor_is_the_last_resort_and_retries_the_same_substep():
+    """A material that fails every sub-step until it is told to try harder: on_floor is
+    called only once bisection has reached the floor, the failed sub-step is retried at
+    the same size (not halved again), and a second floor (nothing more to try) raises."""
+    mesh, loading = sheared_block()
+    material = Fragile(mesh.n_gp, limit=1e-9)
+    calls = []
+
+    def on_floor():
+        calls.append(material.reverts)
+        if len(calls) > 1:
+            return False
+        material.limit = np.inf  # "tries harder": now every sub-step converges
+        return True
+
+    state = initial_state(mesh, material)
+    material.reverts = 0  # initial_state reverts its zero-strain trial
+    path = solve_path(mesh, material, loading, [1.0], state=state, min_step=1.0 / 8,
+                      on_floor=on_floor)
+    assert len(calls) == 1, calls
+    # 1 -> 1/2 -> 1/4 -> 1/8 all fail (4 reverts), then the 1/8 sub-step is retried
+    assert calls[0] == 4 and path.bisections == 3, (calls, path.bisections)
+    steps = np.diff([0.0] + [r.load_factor for r in path.substeps])
+    assert np.isclose(steps[0], 1.0 / 8) and np.isclose(steps.sum(), 1.0), steps
+    material.limit = 1e-9
+    with pytest.raises(RuntimeError, match="below the floor"):
+        solve_path(mesh, material, loading, [2.0], state=path.state, start=1.0,
+                   min_step=1.0 / 8, on_floor=on_floor)
+    assert len(calls) == 2, calls
 
 
 def test_bisection_floor_gives_one_line_error():

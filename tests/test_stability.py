@@ -76,6 +76,33 @@ def test_near_singular_cell_collapses_by_restarts_and_reverts_bitwise(ti_runtime
     assert not _converged_or_flagged(b0, rep, "swollen cell without restarts")
 
 
+def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
+    """The macro model's last resort at the bisection floor (CellMaterial.escalate, the
+    ``on_floor`` of macro.solve_path): the swollen cell above fails as a Gauss point
+    (MaterialFailure, restarts off); escalate() grants it the rescue restarts and the same
+    trial converges; a second escalate() has nothing more to give (False); relax() gives
+    the batch its own settings back; the rescue is counted."""
+    from macro import MaterialFailure
+    from taichi_gem.fe2 import CellMaterial
+
+    pk = _rve200()
+    swollen = Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)
+    own = SolverSettings(tol_eq=1e-8, max_restarts=0)
+    mat = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=10)
+    with pytest.raises(MaterialFailure, match="did not reach equilibrium"):
+        mat.trial(np.zeros((1, 3)))
+    mat.revert()
+    assert mat.escalate() and mat.batch.settings.max_restarts == 10
+    assert not mat.escalate(), "a second escalation must report nothing more to try"
+    stress, tangent = mat.trial(np.zeros((1, 3)))
+    assert mat.last_report.restarts[0] >= 1 and np.all(np.isfinite(tangent))
+    assert -0.2 < stress[0, 0] < -0.01, f"collapsed stress {stress[0]} MPa"
+    mat.relax()
+    assert mat.batch.settings is own and mat.stats.rescues == 1
+    off = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=0)
+    assert not off.escalate(), "rescue_restarts = 0 switches the rescue off"
+
+
 @pytest.mark.parametrize("params", [ContactParams(kn=50.0, kt=5e-5),
                                     ContactParams(kn=5e7, kt=3.5e7)],
                          ids=["kt/kn=1e-6", "kn=1e6x"])
