@@ -631,9 +631,24 @@ def imbalance_floor(mesh, material) -> float:
     return IMBALANCE_STRAIN * float(np.max(batch.kn_np)) * float(np.ptp(mesh.nodes, axis=0).max())
 
 
+def displacement_floor(mesh, material) -> float:
+    """Absolute displacement floor of the macro Newton, mm: ``100 eps L``, the
+    displacement that the cells' force floor (:func:`force_floor`) leaves unresolved
+    (a stress noise of ~100 eps kn is a strain noise of ~100 eps); never below
+    macro's default ``1e-12 L``. It matters in float32 (1.2e-5 L): there the relative
+    correction test alone can never be met at a step that stays near u = 0 (measured:
+    step 0 of the reduced biaxial iterated to ``max_iter``); 0 without cells."""
+    batch = getattr(material, "batch", None)
+    if batch is None:
+        return 0.0
+    L = float(np.ptp(mesh.nodes, axis=0).max())
+    return max(100 * float(np.finfo(batch.npf).eps), 1e-12) * L
+
+
 def with_force_floor(mesh, material, newton: dict) -> dict:
-    """``newton`` with ``atol`` set so that ``rtol * atol`` is :func:`force_floor` (unless
-    ``atol`` is given). ``macro.solve_step`` accepts ``|R| <= rtol * max(ref, atol)``."""
+    """``newton`` with ``atol`` set so that ``rtol * atol`` is :func:`force_floor` and
+    ``uatol`` to :func:`displacement_floor` (unless given). ``macro.solve_step`` accepts
+    ``|R| <= rtol * max(ref, atol)`` and ``|du| <= max(utol * |u|, uatol)``."""
     newton = dict(newton)
     if newton.get("atol") is None:
         floor = force_floor(mesh, material)
@@ -641,6 +656,12 @@ def with_force_floor(mesh, material, newton: dict) -> dict:
             newton["atol"] = floor / newton.get("rtol", 1e-8)
         else:
             newton.pop("atol", None)
+    if newton.get("uatol") is None:
+        floor = displacement_floor(mesh, material)
+        if floor > 0:
+            newton["uatol"] = floor
+        else:
+            newton.pop("uatol", None)
     return newton
 
 

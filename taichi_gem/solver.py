@@ -40,6 +40,10 @@ VOIGT_UNITS = np.array(
 STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell gives up
 PTC_GROW = 10.0  # shift growth after a step that did not lower the residual
 TANGENT_KRYLOV = 20  # the condensation solves (tight tolerance) get this many times max_krylov
+# the condensation solves stop at no less than this many units of roundoff: in float32 a
+# tangent_rtol of 1e-8 is below what the arithmetic resolves, and BiCGSTAB iterated on
+# noise until a near-breakdown step overflowed (NaN columns of C, measured)
+TANGENT_RTOL_EPS = 1000.0
 ESCAPE_AFTER = 4  # consecutive rejected steps before one is taken regardless
 PTC_MAX = 1e3  # largest shift (x kn): steps of about residual / (1000 kn)
 
@@ -486,10 +490,13 @@ def tangent(batch, mask=None) -> np.ndarray:
     Static condensation with the final contact status: for each strain component a,
     solve K_T z_a = dr/dE_a (PCG where K_T is symmetric: no sliding contact, no
     tangential force and a zero step; BiCGSTAB otherwise), then
-    C[:, a] = dSigma/dE_a + dSigma/du . z_a. Call after a converged solve.
+    C[:, a] = dSigma/dE_a + dSigma/du . z_a. Call after a converged solve. The solves'
+    tolerance is ``settings.tangent_rtol``, but not below ``TANGENT_RTOL_EPS`` units of
+    roundoff of the batch's precision (float32: 1.2e-4; float64: no change).
     """
     b = batch
     st = b.settings
+    rtol = max(st.tangent_rtol, TANGENT_RTOL_EPS * float(np.finfo(b.npf).eps))
     mask = b.mask(mask).astype(bool)
     out = np.zeros((b.C, 3, 3))
     sym = _symmetric_cells(b) & mask
@@ -509,11 +516,11 @@ def tangent(batch, mask=None) -> np.ndarray:
         kk.lincomb(b.d_cell, b.active, _scal(b, -1.0), rhs, _scal(b, 0.0, "b"), rhs, rhs)  # -gather
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
-            ok |= pcg(b, op, rhs, x, sym, st.tangent_rtol, TANGENT_KRYLOV * st.max_krylov).converged
+            ok |= pcg(b, op, rhs, x, sym, rtol, TANGENT_KRYLOV * st.max_krylov).converged
         # non-symmetric cells, and symmetric ones whose K_T is indefinite (PCG failed)
         rest = mask & ~ok
         if rest.any():
-            ok |= bicgstab(b, op, rhs, x, rest, st.tangent_rtol, TANGENT_KRYLOV * st.max_krylov).converged
+            ok |= bicgstab(b, op, rhs, x, rest, rtol, TANGENT_KRYLOV * st.max_krylov).converged
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x)
