@@ -279,3 +279,30 @@ def test_checkpoint_and_resume_equal_the_uninterrupted_run(ti_runtime, tmp_path)
         assert np.array_equal(x, y), f"resumed {name} differs by {np.abs(x - y).max():.3e}"
     assert np.array_equal(b.batch.positions(), ref.batch.positions()), "disk positions differ"
     assert np.abs(end.stress - ref.stress0).max() > 1e-4, "the path must leave a trace"
+
+
+# ------------------------------------------------------------------ precision floors
+def test_macro_floors_follow_the_cells_precision():
+    """The macro Newton's absolute floors come from the cells' arithmetic: force
+    100 eps kn L (as rtol * atol) and displacement 100 eps L, never below macro's own
+    1e-12 L; in float64 the displacement floor is exactly macro's default, in float32 it
+    is 1.2e-5 L (a step near u = 0 could not meet the relative test there); explicit
+    values win; a material without cells gets none."""
+    from types import SimpleNamespace
+
+    from taichi_gem.fe2 import displacement_floor, force_floor, with_force_floor
+
+    mesh = rectangle(50.0, 100.0, 1, 2)
+    L = 100.0
+    for npf, want in ((np.float64, 1e-12 * L), (np.float32, 100 * np.finfo(np.float32).eps * L)):
+        cells = SimpleNamespace(batch=SimpleNamespace(npf=npf, kn_np=np.array([50.0, 20.0])))
+        assert displacement_floor(mesh, cells) == pytest.approx(want, rel=1e-12)
+        newton = with_force_floor(mesh, cells, {"rtol": 1e-6})
+        assert newton["uatol"] == pytest.approx(want, rel=1e-12)
+        assert newton["rtol"] * newton["atol"] == pytest.approx(
+            100 * np.finfo(npf).eps * 50.0 * L, rel=1e-12)
+        assert force_floor(mesh, cells) == pytest.approx(100 * np.finfo(npf).eps * 50.0 * L)
+        given = with_force_floor(mesh, cells, {"rtol": 1e-6, "uatol": 1e-3, "atol": 2.0})
+        assert given["uatol"] == 1e-3 and given["atol"] == 2.0
+    plain = with_force_floor(mesh, LinearElastic(mesh.n_gp, 1.0, 1.0), {"rtol": 1e-6})
+    assert "uatol" not in plain and "atol" not in plain
