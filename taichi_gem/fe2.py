@@ -98,6 +98,9 @@ class CellStats:
     tangent_warnings : int
         Trials in which some cell's tangent solve stopped short of its tolerance (the
         tangent is then approximate: Newton slows down but the residual stays exact).
+    tangent_fallbacks : int
+        Cell tangents (summed over trials) replaced by the cell's committed tangent because
+        their condensation solve failed (ERR_KRYLOV) or gave a non-finite value.
     loose_cells : int
         Cell solves (summed over trials) accepted at ``tol_stall`` after a stall
         (error bit ``ERR_LOOSE``; see :class:`~taichi_gem.params.SolverSettings`).
@@ -113,6 +116,7 @@ class CellStats:
     failures: int = 0
     last_failure: str = ""
     tangent_warnings: int = 0
+    tangent_fallbacks: int = 0
     loose_cells: int = 0
     rescues: int = 0
 
@@ -144,6 +148,9 @@ class CellMaterial:
         Stress of the prepared cells at E = 0, MPa (tension-positive, Voigt).
     committed_stress : (n_gp, 3) array
         Stress of the last committed state, MPa.
+    committed_tangent : (n_gp, 3, 3) array or None
+        Tangent of the last committed state, MPa (None before the first commit): the
+        fallback of a cell whose tangent solve fails in a trial.
     last_report : StepReport or None
         The cell report of the last trial.
     stats : CellStats
@@ -162,6 +169,8 @@ class CellMaterial:
         self.stats = CellStats()
         self.last_report = None
         self._trial_stress: np.ndarray | None = None
+        self._trial_tangent: np.ndarray | None = None
+        self.committed_tangent: np.ndarray | None = None
         if prepare:
             rep = batch.solve(np.zeros((2, 2)))
             if not rep.all_converged:
@@ -218,8 +227,16 @@ class CellMaterial:
         stress = b.stress_voigt()
         tangent = b.tangent()
         self.stats.tangent_s += time.perf_counter() - t1
-        if np.any(b.err_np & ERR_KRYLOV):
+        failed = (b.err_np & ERR_KRYLOV) != 0
+        if failed.any():
             self.stats.tangent_warnings += 1
+        failed |= ~np.isfinite(tangent).all((1, 2))
+        if failed.any() and self.committed_tangent is not None:
+            # a condensation solve that did not converge (float32, a near-mechanism) can
+            # return anything, up to 1e16 (measured): a quasi-Newton iteration with the
+            # cell's committed tangent instead; the stress, hence the residual, is exact
+            tangent = np.where(failed[:, None, None], self.committed_tangent, tangent)
+            self.stats.tangent_fallbacks += int(np.count_nonzero(failed))
         self.stats.loose_cells += int(np.count_nonzero(rep.error & ERR_LOOSE))
         if not (np.all(np.isfinite(stress)) and np.all(np.isfinite(tangent))):
             bad = ~np.isfinite(stress).all(1) | ~np.isfinite(tangent).all((1, 2))
@@ -227,7 +244,7 @@ class CellMaterial:
             self.stats.failures += 1
             self.stats.last_failure = f"non-finite stress or tangent at {gauss_label(gp)}"
             raise MaterialFailure(self.stats.last_failure)
-        self._trial_stress = stress
+        self._trial_stress, self._trial_tangent = stress, tangent
         return stress, tangent
 
     def commit(self) -> None:
@@ -235,12 +252,13 @@ class CellMaterial:
         self.batch.commit()
         if self._trial_stress is not None:
             self.committed_stress = self._trial_stress
-        self._trial_stress = None
+            self.committed_tangent = self._trial_tangent
+        self._trial_stress = self._trial_tangent = None
 
     def revert(self) -> None:
         """Discard every cell's trial."""
         self.batch.revert()
-        self._trial_stress = None
+        self._trial_stress = self._trial_tangent = None
 
     # ----------------------------------------------------------------- rescue
     def escalate(self) -> bool:
@@ -279,6 +297,8 @@ class CellMaterial:
         out = dict(self.batch.state_dict())
         out["fe2_stress0"] = self.stress0.copy()
         out["fe2_committed_stress"] = self.committed_stress.copy()
+        if self.committed_tangent is not None:
+            out["fe2_committed_tangent"] = self.committed_tangent.copy()
         return out
 
     def load_state(self, state: dict) -> None:
@@ -286,8 +306,10 @@ class CellMaterial:
         d = dict(state)
         self.stress0 = np.array(d.pop("fe2_stress0"), dtype=np.float64)
         self.committed_stress = np.array(d.pop("fe2_committed_stress"), dtype=np.float64)
+        tangent = d.pop("fe2_committed_tangent", None)  # absent in older checkpoints
+        self.committed_tangent = None if tangent is None else np.array(tangent, np.float64)
         self.batch.load_state(d)
-        self._trial_stress = None
+        self._trial_stress = self._trial_tangent = None
 
     # ----------------------------------------------------------------- helpers
     def _failure_message(self, rep, E_step, show: int = 4) -> str:

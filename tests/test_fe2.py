@@ -306,3 +306,34 @@ def test_macro_floors_follow_the_cells_precision():
         assert given["uatol"] == 1e-3 and given["atol"] == 2.0
     plain = with_force_floor(mesh, LinearElastic(mesh.n_gp, 1.0, 1.0), {"rtol": 1e-6})
     assert "uatol" not in plain and "atol" not in plain
+
+
+def test_a_failed_cell_tangent_falls_back_to_its_committed_one(ti_runtime):
+    """A cell whose condensation solve fails (here: made to return NaN) gets its
+    committed tangent for that trial, the other cells their fresh one; the stress is
+    untouched; before any commit there is nothing to fall back on and the trial fails."""
+    from macro import MaterialFailure
+
+    mat = cells(jammed_hex(4, 4, seed=3), 2)
+    E = np.array([[-1e-4, -2e-4, 5e-5], [-2e-4, -1e-4, 0.0]])
+    fresh = mat.batch.tangent
+
+    def broken():
+        t = fresh()
+        t[1] = np.nan
+        return t
+
+    mat.batch.tangent = broken
+    with pytest.raises(MaterialFailure, match="non-finite"):
+        mat.trial(E)  # nothing committed yet
+    mat.revert()
+    mat.batch.tangent = fresh
+    _, t1 = mat.trial(E)
+    mat.commit()
+    assert np.array_equal(mat.committed_tangent, t1)
+    _, t_ok = mat.trial(2 * E)
+    mat.revert()
+    mat.batch.tangent = broken
+    s2, t2 = mat.trial(2 * E)
+    assert np.array_equal(t2[1], t1[1]) and np.array_equal(t2[0], t_ok[0]), (t2, t1, t_ok)
+    assert mat.stats.tangent_fallbacks == 1 and np.all(np.isfinite(s2))
