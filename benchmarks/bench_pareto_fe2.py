@@ -11,9 +11,9 @@ the six axial strains 0.4, 0.8, ..., 2.4 % that every run visits, over max |q| o
 reference; the volumetric strain is compared the same way. Wall time = the load steps
 (cell preparation, step 0 and kernel compilation excluded: the sum of ``wall_s`` of
 steps >= 1 in convergence.csv). Prints the table and the Pareto front, and writes
-benchmarks/out/pareto_fe2.png.
+benchmarks/out/pareto_fe2.png and the raw histories to benchmarks/out/pareto_fe2.json.
 
-    python benchmarks/bench_pareto_fe2.py [--quick]
+    python benchmarks/bench_pareto_fe2.py [--quick] [--only "tol_eq 1e-05,float32 tol_eq 1e-5"]
 """
 
 import argparse
@@ -73,6 +73,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer settings")
     ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--only", help="comma-separated setting names to run (the reference "
+                    "and the default always run)")
     ap.add_argument("--prepare", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.prepare:
@@ -97,6 +99,9 @@ def main(argv=None):
     runs.append(("float32 tol_eq 1e-5", 12, {}, {"tol_eq": 1e-5}, "float32"))
     runs.append(("6 steps, rtol 1e-4, tol_eq 1e-5", 6, {"rtol": 1e-4}, {"tol_eq": 1e-5},
                  "float64"))
+    if args.only:
+        keep = {"reference", "default", *[n.strip() for n in args.only.split(",")]}
+        runs = [r for r in runs if r[0] in keep]
     # the cell (generated and compressed once, cached) before any timed run
     subprocess.run([sys.executable, __file__, "--prepare"], check=True)
     out = []
@@ -111,6 +116,9 @@ def main(argv=None):
         res = json.loads(line[0])
         out.append((name, steps, res))
         print(f"  ran {name}: {res['status']} {res['wall']:.1f} s", flush=True)
+    OUT.mkdir(exist_ok=True)
+    (OUT / "pareto_fe2.json").write_text(json.dumps(
+        [{"name": n, "steps": s, **r} for n, s, r in out]))  # the raw histories
     ref = next(r for n, s, r in out if n == "reference")
     q_ref, v_ref = _sample(ref, 48)
     qs, vs = np.abs(q_ref).max(), np.abs(v_ref).max()

@@ -327,6 +327,8 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     def status(st, k, lam, msg=""):
         doc = dict(info, status=st, last_step=int(k), load_factor=float(lam), message=msg,
                    loose_cell_solves=int(material.stats.loose_cells),
+                   rescues=int(material.stats.rescues),
+                   tangent_fallbacks=int(material.stats.tangent_fallbacks),
                    updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
         (out / "run.json").write_text(json.dumps(doc, indent=2) + "\n")
 
@@ -384,6 +386,8 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
             stop = stop_after is not None and done >= stop_after
             if k % rs.checkpoint_every == 0 or last or stop:
                 checkpoint(k, lam, state, hist)
+            if not last:
+                status("running", k, lam)  # run.json tells how far a run (or a killed one) got
             bar.set_postfix_str(f"step {k} lambda={lam:.4g} newton={rec.iterations} "
                                 f"|R|={rec.residual:.2e}N sub={rec.substeps} "
                                 f"cells={rec.cell_s:.1f}s", refresh=False)

@@ -100,7 +100,8 @@ class CellStats:
         tangent is then approximate: Newton slows down but the residual stays exact).
     tangent_fallbacks : int
         Cell tangents (summed over trials) replaced by the cell's committed tangent because
-        their condensation solve failed (ERR_KRYLOV) or gave a non-finite value.
+        their condensation solves ended above ``TANGENT_FALLBACK_RELRES`` (or broke down,
+        or gave a non-finite value).
     loose_cells : int
         Cell solves (summed over trials) accepted at ``tol_stall`` after a stall
         (error bit ``ERR_LOOSE``; see :class:`~taichi_gem.params.SolverSettings`).
@@ -124,6 +125,13 @@ class CellStats:
     def cell_s(self) -> float:
         """Total time in the cells, s."""
         return self.solve_s + self.tangent_s
+
+
+# A cell tangent whose condensation solves end above this relative residual is not used
+# (CellMaterial.trial falls back to the committed one). Below it the tangent is still good
+# for Newton even if it missed tangent_rtol (ERR_KRYLOV): replacing every ERR_KRYLOV
+# tangent slowed the reduced biaxial from 32 to 109 s (measured).
+TANGENT_FALLBACK_RELRES = 1e-3
 
 
 class CellMaterial:
@@ -227,10 +235,10 @@ class CellMaterial:
         stress = b.stress_voigt()
         tangent = b.tangent()
         self.stats.tangent_s += time.perf_counter() - t1
-        failed = (b.err_np & ERR_KRYLOV) != 0
-        if failed.any():
+        if np.any(b.err_np & ERR_KRYLOV):
             self.stats.tangent_warnings += 1
-        failed |= ~np.isfinite(tangent).all((1, 2))
+        relres = getattr(b, "tangent_relres", np.zeros(self.n_gp))
+        failed = ~(relres <= TANGENT_FALLBACK_RELRES) | ~np.isfinite(tangent).all((1, 2))
         if failed.any() and self.committed_tangent is not None:
             # a condensation solve that did not converge (float32, a near-mechanism) can
             # return anything, up to 1e16 (measured): a quasi-Newton iteration with the

@@ -492,7 +492,9 @@ def tangent(batch, mask=None) -> np.ndarray:
     tangential force and a zero step; BiCGSTAB otherwise), then
     C[:, a] = dSigma/dE_a + dSigma/du . z_a. Call after a converged solve. The solves'
     tolerance is ``settings.tangent_rtol``, but not below ``TANGENT_RTOL_EPS`` units of
-    roundoff of the batch's precision (float32: 1.2e-4; float64: no change).
+    roundoff of the batch's precision (float32: 1.2e-4; float64: no change). Cells that
+    miss it get ``ERR_KRYLOV``; ``batch.tangent_relres`` (C,) holds each cell's worst
+    relative residual of the three solves (NaN if one broke down).
     """
     b = batch
     st = b.settings
@@ -505,7 +507,9 @@ def tangent(batch, mask=None) -> np.ndarray:
     rhs = b.res  # scratch: residual is recomputed by the next update
     zero = b.work["t"]
     prepare_operators(b, mask, st.tangent_slip_reg)
+    b.tangent_relres = np.zeros(b.C)  # worst relative residual of the three solves (NaN kept)
     for a in range(3):
+        relres = np.zeros(b.C)
         b.dEdir.from_numpy(np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)).astype(b.npf))
         zero.fill(0)
         b.set_active(mask)
@@ -516,12 +520,17 @@ def tangent(batch, mask=None) -> np.ndarray:
         kk.lincomb(b.d_cell, b.active, _scal(b, -1.0), rhs, _scal(b, 0.0, "b"), rhs, rhs)  # -gather
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
-            ok |= pcg(b, op, rhs, x, sym, rtol, TANGENT_KRYLOV * st.max_krylov).converged
+            kr = pcg(b, op, rhs, x, sym, rtol, TANGENT_KRYLOV * st.max_krylov)
+            ok |= kr.converged
+            relres = np.where(sym, kr.relres, relres)
         # non-symmetric cells, and symmetric ones whose K_T is indefinite (PCG failed)
         rest = mask & ~ok
         if rest.any():
-            ok |= bicgstab(b, op, rhs, x, rest, rtol, TANGENT_KRYLOV * st.max_krylov).converged
+            kr = bicgstab(b, op, rhs, x, rest, rtol, TANGENT_KRYLOV * st.max_krylov)
+            ok |= kr.converged
+            relres = np.where(rest, kr.relres, relres)
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
+        b.tangent_relres = np.where(relres <= b.tangent_relres, b.tangent_relres, relres)
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x)
         ks.jacobian_response(b.M, b.d_cell, b.active, b.dEdir, 1, b.e_cnt, b.e_j, b.e_own,
