@@ -1,6 +1,7 @@
 """Scenes, output, checkpoints and the ``taichi-gem run`` command (taichi_gem.scene,
 taichi_gem.output, taichi_gem.checkpoint, taichi_gem.cmd_run)."""
 
+import json
 import subprocess
 import sys
 import tomllib
@@ -93,6 +94,8 @@ BAD = [
     ('follow = "path"', "", r"\[\[traction\]\] #1: missing key 'follow'"),
     ("t_MPa = [0.001, -0.002]", "t_MPa = [0.001]", r"t_MPa = \[0.001\] MPa: must be a list of 2"),
     ("[solver]", "[solver]\nmax_bisections = -1", r"max_bisections = -1 halvings"),
+    ("[solver]", "[solver]\nrescue_restarts = -2", r"rescue_restarts = -2 restarts: must lie"),
+    ("[cells]", "[cells]\npcg_rtol = 1.5", r"pcg_rtol = 1.5 .*must lie in \(0, 1\)"),
     ("[run]", "[runs]", r"unknown table or key 'runs'"),
     ('packing = "hexagonal"', 'packing = "missing.csv"', r"packing = 'missing.csv'.*no such"),
     ("steps = [2, 2]", 'steps = [2, 2]\nunload = "top"',
@@ -205,6 +208,10 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
     assert uy[2] < 0 and abs(uy[4]) < 1e-3 * abs(uy[2]), f"top uy along the path {uy}"
     chead, conv = read_csv(full / "convergence.csv")
     assert np.all(conv[1:, chead.index("newton_iterations")] >= 1), conv
+    assert np.all(conv[:, chead.index("rescues")] == 0), conv  # nothing reached the floor
+    info = json.loads((full / "run.json").read_text())
+    assert info["status"] == "finished" and info["last_step"] == 4, info
+    assert info["rescues"] == 0 and info["tangent_fallbacks"] == 0, info
     out = capsys.readouterr().out
     assert "4 load steps" in out and "arch=" in out, out
 
@@ -216,6 +223,16 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
         a, b = (full / name).read_text(), (part / name).read_text()
         assert a == b, f"{name} of the resumed run differs:\n{a}\n{b}"
     assert (part / "fields.pvd").read_text() == pvd
+
+
+def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
+    from taichi_gem.cmd_run import build_problem
+
+    text = TINY.replace("[solver]", "[solver]\nrescue_restarts = 3").replace(
+        'bonds = "initial"', 'bonds = "initial"\npcg_rtol = 0.1')
+    mat = build_problem(load_scene(scene_file(tmp_path, text))).material
+    assert mat.rescue_restarts == 3 and mat.batch.settings.pcg_rtol == 0.1
+    assert mat.batch.settings.max_restarts == 0, "restarts stay off until the rescue"
 
 
 def test_run_errors_are_one_line(ti_runtime, tmp_path, capsys):
