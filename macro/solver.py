@@ -366,10 +366,11 @@ def solve_path(
                 dlam *= grow
                 continue
             material.revert()
-            if (abs(dlam) / 2 < floor or span == 0) and on_floor is not None and on_floor():
+            at_floor = abs(dlam) / 2 < floor or span == 0
+            if at_floor and on_floor is not None and on_floor():
                 continue  # the material tries harder: the same sub-step again
             bisections += 1
-            if abs(dlam) / 2 < floor or span == 0:
+            if at_floor:
                 last_r = (f"{res.residual:.3e} N (reference {res.reference:.3e} N)"
                           if res.residual_history else "none computed")
                 raise RuntimeError(

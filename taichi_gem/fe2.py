@@ -128,9 +128,9 @@ class CellStats:
 
 
 # A cell tangent whose condensation solves end above this relative residual is not used
-# (CellMaterial.trial falls back to the committed one). Below it the tangent is still good
-# for Newton even if it missed tangent_rtol (ERR_KRYLOV): replacing every ERR_KRYLOV
-# tangent slowed the reduced biaxial from 32 to 109 s (measured).
+# (CellMaterial.trial falls back to the committed one). Below it the tangent is still a
+# good Newton matrix even if it missed tangent_rtol (ERR_KRYLOV, e.g. relres 1e-6), and
+# better than the committed one, which lags a whole step.
 TANGENT_FALLBACK_RELRES = 1e-3
 
 
@@ -237,8 +237,8 @@ class CellMaterial:
         self.stats.tangent_s += time.perf_counter() - t1
         if np.any(b.err_np & ERR_KRYLOV):
             self.stats.tangent_warnings += 1
-        relres = getattr(b, "tangent_relres", np.zeros(self.n_gp))
-        failed = ~(relres <= TANGENT_FALLBACK_RELRES) | ~np.isfinite(tangent).all((1, 2))
+        failed = ~(b.tangent_relres <= TANGENT_FALLBACK_RELRES) \
+            | ~np.isfinite(tangent).all((1, 2))
         if failed.any() and self.committed_tangent is not None:
             # a condensation solve that did not converge (float32, a near-mechanism) can
             # return anything, up to 1e16 (measured): a quasi-Newton iteration with the
@@ -372,7 +372,7 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
     if want_bonds and not params.cohesive:
         raise ValueError("bonds requested but the bond strengths cn_MPa and ct_MPa are both 0")
     batch = CellBatch(list(packings), params, settings, bonds=want_bonds or None)
-    material = CellMaterial(batch, prepare=True)
+    material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts)
     if want_bonds:
         factors = None
         if bond_spread > 0:
@@ -380,8 +380,7 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
             factors = rng.uniform(1 - bond_spread, 1 + bond_spread, batch.n * batch.M)
         batch.bond_initial_contacts(factors=factors,
                                     zero_at_bonding=(bonds == "initial_stress_free"))
-        material = CellMaterial(batch, prepare=True)
-    material.rescue_restarts = int(rescue_restarts)
+        material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts)
     return material
 
 
