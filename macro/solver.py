@@ -15,7 +15,9 @@ Algorithm of one step (from the committed state ``u_n``, stress ``Sigma_n``, tan
 ``iterations`` counts linear solves applied to ``u`` (the predictor is the first), so a
 linear material converges in 1. Where the trial tangent is singular (a softening point at
 its limit, a cell whose contacts all slide in one direction), that iteration uses the
-committed tangent instead (a modified-Newton iteration: slower, but it goes on). A
+committed tangent instead (a modified-Newton iteration: slower, but it goes on). With
+``backtracks > 0`` a :class:`~macro.material.MaterialFailure` at a corrected iterate halves
+that correction (up to ``backtracks`` times) before it counts. A
 :class:`~macro.material.MaterialFailure`, a singular committed tangent too, a non-finite
 value or ``max_iter`` iterations end the step with
 ``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
@@ -182,6 +184,7 @@ def solve_step(
     atol: float = 1e-12,
     uatol: float | None = None,
     max_iter: int = 25,
+    backtracks: int = 0,
 ) -> StepResult:
     """Newton iterations for one quasi-static load step (see the module docstring).
 
@@ -207,6 +210,12 @@ def solve_step(
         bounding-box size), so that a step that stays at u = 0 can converge.
     max_iter : int
         Maximum number of linear solves.
+    backtracks : int
+        When the material fails (:class:`~macro.material.MaterialFailure`) at a Newton
+        iterate after the first, the last correction is halved and the trial repeated, up
+        to this many times per iteration, before the step fails (0: fail at once). The
+        correction of a softening tangent can overshoot far into a region where the
+        material has no state (a cell without equilibrium), while a shorter one does not.
 
     Returns
     -------
@@ -236,15 +245,23 @@ def solve_step(
     if du_f is None:
         return result(False, state, np.zeros_like(f_ext), ref, "singular committed tangent", 0)
     u[free] += du_f
-    iterations, modified = 1, 0
+    iterations, modified, halved = 1, 0, 0
+    du_last = None  # the correction that led to u (None for the predictor)
     while True:
         E_step = gauss_strain(quad, u - state.u)
         trial = state
         try:
             stress, tangent = material.trial(E_step)
         except MaterialFailure as err:
-            return result(False, trial, np.zeros_like(f_ext), ref,
-                          f"material failure: {err}", iterations)
+            if du_last is None or halved >= backtracks:
+                extra = f" ({halved} halvings of the correction)" if halved else ""
+                return result(False, trial, np.zeros_like(f_ext), ref,
+                              f"material failure{extra}: {err}", iterations)
+            du_last = 0.5 * du_last  # back along the correction
+            u[free] -= du_last
+            halved += 1
+            continue
+        halved = 0
         trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
         f_int = assemble_internal_force(quad, trial.stress, thickness)
         R = f_int - f_ext
@@ -273,6 +290,7 @@ def solve_step(
             msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
             return result(False, trial, reactions, ref, msg, iterations)
         u[free] += du_f
+        du_last = du_f
         iterations += 1
 
 

@@ -136,6 +136,8 @@ class CellBatch:
         self._old = None
         self._pre_restart: dict[int, dict] = {}  # cell -> its committed state before restarts
         self._pending_cracks: dict[int, list] = {}  # cell -> cracks of its restarts
+        # sub-steps a cell needed in this step (solver.solve_step), until commit / revert
+        self.cell_substeps = np.ones(self.C, dtype=np.int64)
         from taichi_gem import solver
 
         all_cells = np.ones(self.C, dtype=bool)
@@ -176,6 +178,7 @@ class CellBatch:
         self.b0 = _sca(C, ti.i32)
         self.err = _sca(C, ti.i32)
         self.active = _sca(C, ti.i32)
+        self._active_np = None  # the mask last uploaded to self.active (set_active)
         self.rmax = _sca(C, f)
         self.fscale = _sca(C, f)
         self.nonfinite = _sca(C, ti.i32)
@@ -316,6 +319,7 @@ class CellBatch:
             del self._pre_restart[c]
             self.cracks.extend(self._pending_cracks.pop(c, []))
         self._fold_trial(mask, record=True)
+        self.cell_substeps[mask] = 1
         self.step_index += 1
 
     def _fold_trial(self, mask, record: bool) -> list:
@@ -406,6 +410,7 @@ class CellBatch:
 
         mask = self.mask(cells).astype(bool)
         self._restore_cells(mask)
+        self.cell_substeps[mask] = 1
         self.set_active(mask)
         kst.zero_trial(self.d_cell, self.active, self.du)
         self.dE_np[mask] = 0.0
@@ -476,6 +481,7 @@ class CellBatch:
         self.step_index = int(state["step_index"])
         self._pre_restart.clear()
         self._pending_cracks.clear()
+        self.cell_substeps[:] = 1
         self.rebuilds = int(state["rebuilds"])
         cr = np.asarray(state["cracks"])
         self.cracks = [cr] if len(cr) else []
@@ -554,7 +560,20 @@ class CellBatch:
         return m
 
     def set_active(self, mask):
-        self.active.from_numpy(np.asarray(mask, dtype=np.int32))
+        """Upload the (C,) cell mask that the kernels act on; skipped when it equals the
+        mask uploaded last (an upload costs about a kernel launch, and the solver sets
+        the mask several times per iteration). A kernel that writes ``active`` itself
+        (BiCGSTAB clears the flags of converged cells) must be followed by
+        :meth:`forget_active`."""
+        m = np.asarray(mask, dtype=np.int32)
+        if self._active_np is not None and np.array_equal(m, self._active_np):
+            return
+        self.active.from_numpy(m)
+        self._active_np = m.copy()
+
+    def forget_active(self) -> None:
+        """The device mask may no longer be the last upload (a kernel wrote it)."""
+        self._active_np = None
 
     def cell_slice(self, c) -> slice:
         """Disk index range of cell c."""

@@ -95,10 +95,12 @@ def build_problem(scene) -> Problem:
     quad = quadrature(mesh)
     params = ContactParams(kn=cs.kn_N_per_mm, kt=cs.kt_N_per_mm, phi_deg=cs.phi_deg,
                            cn=cs.cn_MPa, ct=cs.ct_MPa)
-    settings = SolverSettings(tol_eq=cs.tol_eq, max_newton=cs.max_newton, pcg_rtol=cs.pcg_rtol)
+    settings = SolverSettings(tol_eq=cs.tol_eq, max_newton=cs.max_newton, pcg_rtol=cs.pcg_rtol,
+                              max_substeps=scene.solver.cell_substeps)
     material = make_cells(_packing(cs), mesh.n_gp, params, settings, bonds=cs.bonds,
                           bond_spread=cs.bond_spread, seed=cs.seed,
-                          rescue_restarts=scene.solver.rescue_restarts)
+                          rescue_restarts=scene.solver.rescue_restarts,
+                          rescue_substeps=scene.solver.rescue_substeps)
     sigma0 = material.stress0.mean(axis=0)
 
     def loading(lam: float):
@@ -249,7 +251,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
 
     out = Path(out)
     sv, rs = scene.solver, scene.run
-    newton = dict(rtol=sv.rtol, utol=sv.utol, max_iter=sv.max_iter)
+    newton = dict(rtol=sv.rtol, utol=sv.utol, max_iter=sv.max_iter, backtracks=sv.backtracks)
     ckpt_path = out / "checkpoint.npz"
     if resume:
         ck = load_checkpoint(ckpt_path)  # before the (slow) cell preparation
@@ -329,6 +331,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                    loose_cell_solves=int(material.stats.loose_cells),
                    rescues=int(material.stats.rescues),
                    tangent_fallbacks=int(material.stats.tangent_fallbacks),
+                   substepped_cells=int(material.stats.substepped_cells),
                    updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
         (out / "run.json").write_text(json.dumps(doc, indent=2) + "\n")
 

@@ -108,6 +108,9 @@ class CellStats:
     rescues : int
         Times :meth:`CellMaterial.escalate` switched the equilibrium restarts on because a
         macro sub-step had failed at the bisection floor.
+    substepped_cells : int
+        Cell solves (summed over trials) that cut their step strain into sub-steps
+        (``SolverSettings.max_substeps``) after failing at the whole step.
     """
 
     trials: int = 0
@@ -120,6 +123,7 @@ class CellStats:
     tangent_fallbacks: int = 0
     loose_cells: int = 0
     rescues: int = 0
+    substepped_cells: int = 0
 
     @property
     def cell_s(self) -> float:
@@ -147,7 +151,10 @@ class CellMaterial:
         Pass False when the batch is already committed (e.g. restored from a checkpoint).
     rescue_restarts : int
         Equilibrium restarts (``SolverSettings.max_restarts``) that :meth:`escalate` grants
-        the cells when a macro sub-step has failed at the bisection floor (0: no rescue).
+        the cells when a macro sub-step has failed at the bisection floor (0: none).
+    rescue_substeps : int
+        Cell sub-steps (``SolverSettings.max_substeps``) that :meth:`escalate` grants
+        (1: none). With both at their "none" the rescue is off.
 
     Attributes
     ----------
@@ -169,10 +176,12 @@ class CellMaterial:
         If a cell does not reach equilibrium at zero strain (names the Gauss points).
     """
 
-    def __init__(self, batch, *, prepare: bool = True, rescue_restarts: int = 10):
+    def __init__(self, batch, *, prepare: bool = True, rescue_restarts: int = 10,
+                 rescue_substeps: int = 8):
         self.batch = batch
         self.n_gp = int(batch.C)
         self.rescue_restarts = int(rescue_restarts)
+        self.rescue_substeps = int(rescue_substeps)
         self._settings = None  # the batch's own settings while escalated
         self.stats = CellStats()
         self.last_report = None
@@ -228,6 +237,8 @@ class CellMaterial:
         self.stats.solve_s += t1 - t0
         self.last_report = rep
         self.stats.max_iterations = int(np.max(rep.iterations, initial=0))
+        if rep.substeps is not None:
+            self.stats.substepped_cells += int(np.count_nonzero(rep.substeps > 1))
         if not rep.all_converged:
             self.stats.failures += 1
             self.stats.last_failure = self._failure_message(rep, E_step)
@@ -272,25 +283,28 @@ class CellMaterial:
     def escalate(self) -> bool:
         """The last resort of a macro sub-step at the bisection floor (``on_floor`` of
         :func:`macro.solve_path`): give every cell ``rescue_restarts`` equilibrium
-        restarts (``solver.solve_step``), so that a cell whose arrangement collapses (a
-        buckling force chain, the last bonds of a tensile load path) is followed through
-        the collapse instead of stalling.
+        restarts and ``rescue_substeps`` sub-steps (``solver.solve_step``) for the rest of
+        the load step, so that a cell whose arrangement collapses (a buckling force chain,
+        the last bonds of a tensile load path) is followed through the collapse instead
+        of stalling.
 
-        They are off in ordinary sub-steps because a restarted trial costs up to
-        ``rescue_restarts`` more solves, and bisection gets through most stalls more
-        cheaply (docs/cell_solver.md). Call :meth:`relax` at the end of the load step.
+        They are off in ordinary sub-steps because a restarted or sub-stepped trial costs
+        more solves, and bisection gets through most stalls more cheaply
+        (docs/cell_solver.md). Call :meth:`relax` at the end of the load step.
 
         Returns
         -------
         bool
-            True if the restarts were switched on now; False if they already were (or
-            the rescue is off): the sub-step must then fail.
+            True if the rescue was switched on now; False if it already was (or it is
+            off, or the batch already has as much): the sub-step must then fail.
         """
         st = self.batch.settings
-        if self._settings is not None or st.max_restarts >= self.rescue_restarts:
+        more = replace(st, max_restarts=max(st.max_restarts, self.rescue_restarts),
+                       max_substeps=max(st.max_substeps, self.rescue_substeps))
+        if self._settings is not None or more == st:
             return False
         self._settings = st
-        self.batch.settings = replace(st, max_restarts=self.rescue_restarts)
+        self.batch.settings = more
         self.stats.rescues += 1
         return True
 
@@ -332,7 +346,7 @@ class CellMaterial:
 
 def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
                bond_spread: float = 0.0, seed: int = 0,
-               rescue_restarts: int = 10) -> CellMaterial:
+               rescue_restarts: int = 10, rescue_substeps: int = 8) -> CellMaterial:
     """Build the batch of one cell per Gauss point and prepare it (equilibrate, bond).
 
     Parameters
@@ -352,8 +366,9 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
         Random strength factors uniform in ``[1 - s, 1 + s]`` per contact (0: all equal).
     seed : int
         Seed of those factors.
-    rescue_restarts : int
-        :attr:`CellMaterial.rescue_restarts` (restarts granted at the bisection floor).
+    rescue_restarts, rescue_substeps : int
+        :attr:`CellMaterial.rescue_restarts`, ``rescue_substeps`` (granted at the bisection
+        floor).
 
     Returns
     -------
@@ -372,7 +387,8 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
     if want_bonds and not params.cohesive:
         raise ValueError("bonds requested but the bond strengths cn_MPa and ct_MPa are both 0")
     batch = CellBatch(list(packings), params, settings, bonds=want_bonds or None)
-    material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts)
+    material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts,
+                            rescue_substeps=rescue_substeps)
     if want_bonds:
         factors = None
         if bond_spread > 0:
@@ -380,7 +396,8 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
             factors = rng.uniform(1 - bond_spread, 1 + bond_spread, batch.n * batch.M)
         batch.bond_initial_contacts(factors=factors,
                                     zero_at_bonding=(bonds == "initial_stress_free"))
-        material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts)
+        material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts,
+                            rescue_substeps=rescue_substeps)
     return material
 
 

@@ -144,6 +144,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
     b.set_active(mask)
     kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters)
+    b.forget_active()  # bicg_init and the iterations clear the flags of converged cells
     for k in range(maxit):
         if k % POLL_EVERY == 0 and not b.active.to_numpy().any():
             break

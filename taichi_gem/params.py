@@ -124,6 +124,14 @@ class SolverSettings:
         equilibrium, but in the FE2 examples, where bisection of the macro step handles
         the same stalls, they doubled the run time (biaxial test 116 -> 276 s, bending
         66 -> 171 s). Turn on (e.g. 10) for single-cell paths through a collapse.
+    max_substeps : int
+        Largest number of sub-steps into which a cell that fails at its whole step strain
+        cuts it (``solver.solve_step``): the failed cells, and only they, are solved
+        again from their committed state along dE/2, dE/2 (then 4, 8, ... up to this
+        number) with an equilibrium (and, for the contact history, a commit) after each
+        sub-step. 1 switches it off. A cell that has needed k sub-steps keeps them for
+        every re-solve until the next commit or revert (the step map stays one function
+        of dE through the macro Newton iteration).
     """
 
     tol_eq: float = 1e-8
@@ -143,6 +151,7 @@ class SolverSettings:
     max_relax: int = 1
     relax_steps: int = 500
     max_restarts: int = 0
+    max_substeps: int = 1
 
     def __post_init__(self):
         for name in ("tol_eq", "tol_stall", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
@@ -154,7 +163,7 @@ class SolverSettings:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"solver setting {name} must be an integer >= 0, got {v!r}")
-        for name in ("max_newton", "max_krylov", "relax_steps"):
+        for name in ("max_newton", "max_krylov", "relax_steps", "max_substeps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"solver setting {name} must be a positive integer, got {v!r}")

@@ -128,6 +128,9 @@ class SolverSpec:
     max_bisections: int = 6
     initial_imbalance: float = 0.05
     rescue_restarts: int = 10
+    rescue_substeps: int = 8
+    cell_substeps: int = 1
+    backtracks: int = 0
 
 
 @dataclass(frozen=True)
@@ -434,6 +437,12 @@ def _solver(source, data) -> SolverSpec:
                                 check=lambda v: 0 <= v <= 1, problem="must lie in [0, 1]"),
         rescue_restarts=t.get("rescue_restarts", "int", 10, "restarts",
                               check=lambda v: 0 <= v <= 100, problem="must lie in [0, 100]"),
+        rescue_substeps=t.get("rescue_substeps", "int", 8, "sub-steps",
+                              check=lambda v: 1 <= v <= 64, problem="must lie in [1, 64]"),
+        cell_substeps=t.get("cell_substeps", "int", 1, "sub-steps",
+                            check=lambda v: 1 <= v <= 64, problem="must lie in [1, 64]"),
+        backtracks=t.get("backtracks", "int", 0, "halvings",
+                         check=lambda v: 0 <= v <= 10, problem="must lie in [0, 10]"),
     )
     t.done()
     return spec

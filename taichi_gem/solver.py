@@ -28,6 +28,7 @@ import numpy as np
 from taichi_gem import kernels_contact as kc
 from taichi_gem import kernels_krylov as kk
 from taichi_gem import kernels_neighbors as kn_
+from taichi_gem import kernels_state as kst
 from taichi_gem import kernels_stiffness as ks
 from taichi_gem.krylov import StiffnessOperator, bicgstab, pcg
 from taichi_gem.relax import relax
@@ -64,6 +65,7 @@ class StepReport:
     rebuilds: int
     relaxation_steps: np.ndarray | None = None  # pseudo-dynamic (FIRE) steps per cell
     restarts: np.ndarray | None = None  # equilibrium restarts per cell (solve_step)
+    substeps: np.ndarray | None = None  # sub-steps per cell (solve_step; 1: whole step)
 
     @property
     def all_converged(self) -> bool:
@@ -453,9 +455,74 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     and it is equilibrated again at zero further strain. A collapse that no single Newton
     solve finds (a near-jammed cell, a cell losing its last bonds) is followed this way in
     a few stages; revert still returns to the state committed before the step.
+
+    A cell that fails is then solved again from its committed state in k = 2, 4, ...
+    ``settings.max_substeps`` sub-steps (:func:`_substep_cells`), the others untouched:
+    the local path through a collapse or a bond cascade is followed in smaller strain
+    increments, with one return mapping of the contact law per sub-step. Its level k is
+    kept in ``batch.cell_substeps`` for every re-solve until the next commit or revert.
+    ``StepReport.substeps`` gives each cell's k (1: the whole step at once). With
+    sub-steps on, the restarts run only at the finest level (k = ``max_substeps``): a
+    restart keeps the breaks of an overshooting trial, sub-steps follow the path. A cell
+    at zero step strain has nothing to cut: it gets its restarts at once.
     """
-    m = batch.mask(mask).astype(bool)
-    batch._restore_cells(m)  # a re-solve starts from the committed state, not a restart
+    b = batch
+    m = b.mask(mask).astype(bool)
+    dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2)).copy()
+    level = np.where(m, b.cell_substeps, 1)
+    whole = m & (level <= 1)
+    rep = _empty_report(b.C)
+    levels = _levels(b.settings.max_substeps)
+    last = levels[-1] if levels else 1  # the restarts, if any, come at the finest level
+    still = np.all(dE == 0, axis=(1, 2))  # nothing to cut: restarts at once
+    if whole.any():
+        _merge(rep, _solve_whole(b, dE, whole, still | (last == 1)), whole)
+    kept = {int(k) for k in np.unique(level[m & (level > 1)])}
+    for k in sorted(set(levels) | kept):
+        todo = m & (((level <= 1) & ~rep.converged) | (level == k)) & ~still
+        todo &= (rep.error & kn_.ERR_NONFINITE) == 0
+        if not todo.any():
+            continue
+        _merge(rep, _substep_cells(b, dE, todo, k, k >= last), todo)
+        b.cell_substeps[todo] = k
+        level[todo] = k
+        rep.substeps[todo] = k
+        # a cell that fails at k tries 2k (it is marked as not yet at its level)
+        level[todo & ~rep.converged] = 1
+    return rep
+
+
+def _levels(max_substeps: int) -> list[int]:
+    """Sub-step counts 2, 4, ... up to ``max_substeps`` (which ends the list)."""
+    out, k = [], 2
+    while k < max_substeps:
+        out.append(k)
+        k *= 2
+    if max_substeps > 1:
+        out.append(int(max_substeps))
+    return out
+
+
+def _empty_report(C: int) -> StepReport:
+    z = np.zeros(C, dtype=np.int64)
+    return StepReport(np.zeros(C, dtype=bool), z.copy(), z.copy(), np.full(C, np.nan),
+                      z.copy(), 0, z.copy(), z.copy(), np.ones(C, dtype=np.int64))
+
+
+_COUNTS = ("iterations", "krylov_iterations", "relaxation_steps", "restarts")
+
+
+def _merge(rep: StepReport, part: StepReport, cells) -> None:
+    """Copy the outcome of ``cells`` from ``part`` into ``rep`` (work counts summed)."""
+    for k in ("converged", "residual", "error"):
+        getattr(rep, k)[cells] = getattr(part, k)[cells]
+    for k in _COUNTS:
+        getattr(rep, k)[cells] += getattr(part, k)[cells]
+    rep.rebuilds += part.rebuilds
+
+
+def _begin(batch, dE, m) -> None:
+    """Set the step strain of the masked cells and clear their per-solve error bits."""
     set_step(batch, dE, m)
     sticky = kn_.ERR_LOST_CONTACT | kn_.ERR_NO_MATE  # per solve, not for ever
     batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV
@@ -464,22 +531,77 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     if np.any(err[m] & sticky):
         err[m] &= ~sticky
         batch.err.from_numpy(err)
-    rep = equilibrate(batch, m)
+
+
+def _solve_whole(batch, dE, m, restarts) -> StepReport:
+    """The masked cells from their committed state under their whole step strain
+    (``restarts``: (C,) bool, the cells allowed to restart)."""
+    batch._restore_cells(m)  # a re-solve starts from the committed state, not a restart
+    _begin(batch, dE, m)
+    return _restart_stalled(batch, m, equilibrate(batch, m), restarts)
+
+
+def _restart_stalled(batch, m, rep: StepReport, restarts=True) -> StepReport:
+    """Up to ``settings.max_restarts`` equilibrium restarts of the stalled cells (of those
+    in ``restarts``: a (C,) bool mask, or a bool for all)."""
     rep.restarts = np.zeros(batch.C, dtype=np.int64)
+    allowed = np.broadcast_to(np.asarray(restarts, dtype=bool), (batch.C,))
     for _ in range(batch.settings.max_restarts):
-        stuck = m & ~rep.converged & ((rep.error & kn_.ERR_STALLED) != 0) \
+        stuck = m & allowed & ~rep.converged & ((rep.error & kn_.ERR_STALLED) != 0) \
             & ((rep.error & kn_.ERR_NONFINITE) == 0)
         if not stuck.any():
             break
         batch.restart_from_trial(stuck)
         batch.err_np[stuck] = 0
         again = equilibrate(batch, stuck)
-        rep.restarts[stuck] += 1
-        for k in ("converged", "residual", "error"):
-            getattr(rep, k)[stuck] = getattr(again, k)[stuck]
-        for k in ("iterations", "krylov_iterations", "relaxation_steps"):
-            getattr(rep, k)[stuck] += getattr(again, k)[stuck]
-        rep.rebuilds += again.rebuilds
+        again.restarts = np.ones(batch.C, dtype=np.int64)
+        _merge(rep, again, stuck)
+    return rep
+
+
+def substep_strains(dE, k: int) -> list[np.ndarray]:
+    """The k sub-step strains d_1 .. d_k ((..., 2, 2), symmetric) of a step dE.
+
+    Sub-step j takes the cell matrix from ``(I + (j-1) x) H0`` to ``(I + j x) H0``,
+    ``x = dE / k``: ``d_j = x (I + (j-1) x)^-1`` (symmetric, as x and its own polynomials
+    commute), so that after the k sub-steps the cell matrix is exactly ``(I + dE) H0``.
+    """
+    x = np.asarray(dE, dtype=np.float64) / k
+    eye = np.broadcast_to(np.eye(2), x.shape)
+    out = []
+    for j in range(1, k + 1):
+        d = x @ np.linalg.inv(eye + (j - 1) * x)
+        out.append(0.5 * (d + np.swapaxes(d, -1, -2)))
+    return out
+
+
+def _substep_cells(batch, dE, m, k: int, restarts: bool) -> StepReport:
+    """The masked cells from their committed state along their step strain in k sub-steps.
+
+    Every sub-step is equilibrated (with restarts if ``restarts``: at the finest level
+    only, as a restart keeps the extra breaks of an overshooting trial; docs/cell_solver.md);
+    between sub-steps the converged trial becomes the reference of the rest of the step
+    (``CellBatch.restart_from_trial``: one return mapping of friction and bonds per
+    sub-step, as with k load steps). A cell that fails a sub-step stops there and is
+    reported failed. The trial state is the last sub-step's: stress and tangent (w.r.t. a
+    further strain of the current cell matrix, the same to first order in dE) are those
+    of the end of the step.
+    """
+    b = batch
+    b._restore_cells(m)
+    b.set_active(m)
+    kst.zero_trial(b.d_cell, b.active, b.du)  # the whole step's du is no guess for dE/k
+    rep = _empty_report(b.C)
+    go = m.copy()
+    for j, d in enumerate(substep_strains(dE, k)):
+        if j > 0:
+            b.restart_from_trial(go)
+        _begin(b, d, go)
+        part = _restart_stalled(b, go, equilibrate(b, go), restarts)
+        _merge(rep, part, go)
+        go &= part.converged
+        if not go.any():
+            break
     return rep
 
 

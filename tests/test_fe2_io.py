@@ -95,6 +95,9 @@ BAD = [
     ("t_MPa = [0.001, -0.002]", "t_MPa = [0.001]", r"t_MPa = \[0.001\] MPa: must be a list of 2"),
     ("[solver]", "[solver]\nmax_bisections = -1", r"max_bisections = -1 halvings"),
     ("[solver]", "[solver]\nrescue_restarts = -2", r"rescue_restarts = -2 restarts: must lie"),
+    ("[solver]", "[solver]\ncell_substeps = 0", r"cell_substeps = 0 sub-steps: must lie in \[1, 64\]"),
+    ("[solver]", "[solver]\nrescue_substeps = 65", r"rescue_substeps = 65 sub-steps: must lie"),
+    ("[solver]", "[solver]\nbacktracks = 11", r"backtracks = 11 halvings: must lie in \[0, 10\]"),
     ("[cells]", "[cells]\npcg_rtol = 1.5", r"pcg_rtol = 1.5 .*must lie in \(0, 1\)"),
     ("[run]", "[runs]", r"unknown table or key 'runs'"),
     ('packing = "hexagonal"', 'packing = "missing.csv"', r"packing = 'missing.csv'.*no such"),
@@ -233,6 +236,31 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     mat = build_problem(load_scene(scene_file(tmp_path, text))).material
     assert mat.rescue_restarts == 3 and mat.batch.settings.pcg_rtol == 0.1
     assert mat.batch.settings.max_restarts == 0, "restarts stay off until the rescue"
+    assert mat.rescue_substeps == 8 and mat.batch.settings.max_substeps == 1, "only in the rescue"
+    text = TINY.replace("[solver]", "[solver]\ncell_substeps = 4\nrescue_substeps = 16")
+    mat = build_problem(load_scene(scene_file(tmp_path, text, "sub.toml"))).material
+    assert mat.batch.settings.max_substeps == 4 and mat.rescue_substeps == 16
+    assert mat.escalate() and mat.batch.settings.max_substeps == 16
+    mat.relax()
+    assert mat.batch.settings.max_substeps == 4
+
+
+def test_backtracks_reach_the_macro_newton(ti_runtime, tmp_path, monkeypatch):
+    import macro.solver
+    from taichi_gem.cmd_run import run_scene
+
+    seen = []
+    real = macro.solver.solve_step
+
+    def spy(*args, **kw):
+        seen.append(kw.get("backtracks"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(macro.solver, "solve_step", spy)
+    text = TINY.replace("[solver]", "[solver]\nbacktracks = 2")
+    run_scene(load_scene(scene_file(tmp_path, text)), tmp_path / "o", progress=False,
+              stop_after=1)
+    assert seen and set(seen) == {2}, seen
 
 
 def test_run_errors_are_one_line(ti_runtime, tmp_path, capsys):

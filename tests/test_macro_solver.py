@@ -170,6 +170,56 @@ def test_singular_trial_tangent_falls_back_to_the_committed_one():
     assert err < 1e-8, f"modified Newton vs Newton: {err:.2e}"
 
 
+class Overshooting(Cubic):
+    """Cubic, but the first trial after the predictor returns a tangent 0.4 times the true
+    one (its correction is 2.5 times too long: a point about to soften), and there is no
+    state farther than ``radius`` from ``center`` (a trial there fails; the committed state
+    at a zero step is always there)."""
+
+    def __init__(self, n_gp, center, radius, **kw):
+        super().__init__(n_gp, **kw)
+        self.center, self.radius, self.failures, self.soft = center, radius, 0, 1
+
+    def trial(self, E_step):
+        if np.any(E_step != 0) and np.abs(self.E + E_step - self.center).max() > self.radius:
+            self.failures += 1
+            raise MaterialFailure(f"no state beyond {self.radius:.3g}")
+        stress, tangent = super().trial(E_step)
+        if np.any(E_step != 0) and self.soft:
+            self.soft -= 1
+            tangent = 0.4 * tangent
+        return stress, tangent
+
+
+def test_backtracking_halves_an_overshooting_correction_instead_of_failing():
+    """A correction that lands where the material has no state is halved (backtracks) and
+    the step converges to the exact-tangent answer; with backtracks = 0 the same step
+    fails with a material failure; a failing predictor is not backtracked (its length is
+    the load step's, which bisection cuts)."""
+    mesh, loading = sheared_block()
+    kw = dict(rtol=1e-10, utol=1e-10, max_iter=30)
+    exact = solve_step(mesh, m := Cubic(mesh.n_gp, k=2e3), initial_state(mesh, m), loading(1.0),
+                       **kw)
+    pred = solve_step(mesh, m := Cubic(mesh.n_gp, k=2e3), initial_state(mesh, m), loading(1.0),
+                      max_iter=1)  # its trial is the predictor's
+    radius = 1.2 * np.abs(pred.strain - exact.strain).max()  # the predictor is inside
+
+    def material():
+        return Overshooting(mesh.n_gp, exact.strain, radius, k=2e3)
+
+    mat = material()
+    res0 = solve_step(mesh, mat, initial_state(mesh, mat), loading(1.0), **kw)
+    assert not res0.converged and "material failure" in res0.message, res0.message
+    mat = material()
+    res = solve_step(mesh, mat, initial_state(mesh, mat), loading(1.0), backtracks=4, **kw)
+    assert res.converged and mat.failures >= 1, (res.message, mat.failures)
+    err = np.abs(res.u - exact.u).max() / np.abs(exact.u).max()
+    assert err < 1e-8, f"backtracked Newton vs Newton: {err:.2e}"
+    tight = Overshooting(mesh.n_gp, exact.strain, 0.1 * radius, k=2e3)
+    bad = solve_step(mesh, tight, initial_state(mesh, tight), loading(1.0), backtracks=4, **kw)
+    assert not bad.converged and tight.failures == 1, (bad.message, tight.failures)
+
+
 def test_solve_step_reports_failure_without_raising():
     mesh, loading = sheared_block()
     material = Fragile(mesh.n_gp, limit=1e-6)

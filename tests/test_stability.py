@@ -99,8 +99,111 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     assert -0.2 < stress[0, 0] < -0.01, f"collapsed stress {stress[0]} MPa"
     mat.relax()
     assert mat.batch.settings is own and mat.stats.rescues == 1
-    off = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=0)
-    assert not off.escalate(), "rescue_restarts = 0 switches the rescue off"
+    off = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=0,
+                       rescue_substeps=1)
+    assert not off.escalate(), "rescue_restarts = 0 and rescue_substeps = 1: no rescue"
+
+
+def test_substep_strains_compose_to_the_step_exactly():
+    """The k sub-step strains of solver.substep_strains are symmetric and their cell
+    matrices compose to (I + dE) H0 to roundoff, for a step of 1 % mixed strain."""
+    from taichi_gem.solver import substep_strains
+
+    dE = 1e-2 * MIXED
+    for k in (2, 3, 8):
+        prod = np.eye(2)
+        for d in substep_strains(dE, k):
+            assert np.array_equal(d, d.T)
+            prod = (np.eye(2) + d) @ prod
+        assert np.max(np.abs(prod - np.eye(2) - dE)) <= 4e-16, (k, prod - np.eye(2) - dE)
+    batched = substep_strains(np.stack([dE, -dE]), 4)
+    assert np.allclose(batched[2][1], substep_strains(-dE, 4)[2], rtol=0, atol=1e-18)
+
+
+def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
+    """A cell set to 2 sub-steps (batch.cell_substeps, as solve_step sets it after a whole-
+    step failure) gives the stress of two committed solves along the sub-step strains (to
+    1e-13: summation order) and commits to the same positions and cell matrix; revert restores the committed state bitwise;
+    the cell beside another (whole-step) cell gives the same bits; the other cell is not
+    touched. A jammed 64-disk cell, 2e-3 compression with shear: sub-stepping changes the
+    answer (the incremental springs see two steps instead of one) by 6e-6 of the stress,
+    far above the roundoff."""
+    from taichi_gem.solver import substep_strains
+
+    pk = jammed_hex(8, 8, seed=3)
+    dE = -2e-3 * U22 + 2e-3 * U12
+    ref = _batch([pk])
+    assert ref.solve(np.zeros((2, 2))).all_converged
+    ref.commit()
+    for d in substep_strains(dE, 2):
+        assert ref.solve(d).all_converged
+        ref.commit()
+    b = _batch([pk, pk])
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    before = b.state_dict()
+    b.cell_substeps[0] = 2
+    rep = b.solve(np.stack([dE, dE]))
+    assert rep.all_converged and list(rep.substeps) == [2, 1], rep.substeps
+    scale = np.abs(ref.stress()[0]).max()
+    # the same operations up to summation order: 1e-13 of the stress (measured 7e-15)
+    assert np.max(np.abs(b.stress()[0] - ref.stress()[0])) <= 1e-13 * scale
+    assert np.max(np.abs(b.stress()[0] - b.stress()[1])) > 1e-6 * scale, "sub-steps changed nothing"
+    sub, whole = b.stress()[0].copy(), b.stress()[1].copy()
+    b.revert()
+    assert b.cell_substeps[0] == 1, "revert must end the sub-stepping"
+    after = b.state_dict()
+    for k, v in before.items():
+        assert np.array_equal(np.asarray(v), np.asarray(after[k])), f"revert changed {k}"
+    alone = _batch([pk])
+    assert alone.solve(np.zeros((2, 2))).all_converged
+    alone.commit()
+    alone.cell_substeps[0] = 2
+    assert alone.solve(dE).all_converged
+    assert np.array_equal(alone.stress()[0], sub), "a sub-stepped cell depends on its batch"
+    b.cell_substeps[0] = 2
+    assert b.solve(np.stack([dE, dE])).all_converged
+    assert np.array_equal(b.stress()[0], sub) and np.array_equal(b.stress()[1], whole)
+    b.commit()
+    n = pk.n
+    assert np.max(np.abs(b.positions()[:n] - ref.positions())) <= 1e-12 * pk.cell.max()
+    assert np.allclose(b.H0_np[0], ref.H0_np[0], rtol=0, atol=1e-15 * pk.cell.max())
+
+
+def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
+    """The bending example's cell (bend200: bonded stress free, strengths 0.1 MPa x
+    U[0.5, 1.5]) under one 1e-3 step of mixed tension: the bonds break in a cascade that
+    one Newton solve from the committed state does not follow (it stalls: a clean
+    failure). With 10 equilibrium restarts the whole step converges but keeps the breaks
+    of its overshooting trials (91 bonds, measured); with max_substeps = 4 as well, the
+    restarts wait for the finest level, and the cell, re-solved alone in 2 (fails) then 4
+    sub-steps, ends in equilibrium with no restart and a third of the breaks (37, the
+    count that 8 to 64 sub-steps also give: 31-36; docs/cell_solver.md)."""
+    from pathlib import Path
+
+    pk = read_packing(Path(__file__).parents[1] / "taichi_gem" / "data" / "bend200.csv")
+    params = ContactParams(kn=100.0, kt=70.0, phi_deg=25.0, cn=0.1, ct=0.1)
+    dE = 1e-3 * np.array([[1.0, 0.3], [0.3, -0.2]])
+    out = {}
+    for restarts, substeps in ((0, 1), (10, 1), (10, 4)):
+        b = _batch([pk], params, SolverSettings(tol_eq=1e-8, max_restarts=restarts,
+                                                max_substeps=substeps), bonds=True)
+        assert b.solve(np.zeros((2, 2))).all_converged
+        b.commit()
+        f = np.random.default_rng(1).uniform(0.5, 1.5, b.n * b.M)
+        b.bond_initial_contacts(factors=f, zero_at_bonding=True)
+        assert b.solve(np.zeros((2, 2))).all_converged
+        b.commit()
+        rep = b.solve(dE)
+        out[restarts, substeps] = (b, rep, int(b.contact_counts()[0, 2]))
+    b, rep, _ = out[0, 1]
+    assert not _converged_or_flagged(b, rep, "whole 1e-3 step") and rep.substeps[0] == 1
+    b, rep, restarted = out[10, 1]
+    assert rep.all_converged and rep.restarts[0] >= 1 and rep.substeps[0] == 1, rep
+    b, rep, stepped = out[10, 4]
+    assert rep.all_converged and rep.substeps[0] == 4 and rep.restarts[0] == 0, rep
+    assert rep.residual[0] <= 1e-8 and np.all(np.isfinite(b.stress()))
+    assert 0 < stepped and 2 * stepped < restarted, (stepped, restarted)
 
 
 @pytest.mark.parametrize("params", [ContactParams(kn=50.0, kt=5e-5),
