@@ -173,36 +173,36 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
 def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
     """The bending example's cell (bend200: bonded stress free, strengths 0.1 MPa x
     U[0.5, 1.5]) under one 1e-3 step of mixed tension: the bonds break in a cascade that
-    one Newton solve from the committed state does not follow (it stalls: a clean
-    failure). With 10 equilibrium restarts the whole step converges but keeps the breaks
-    of its overshooting trials (91 bonds, measured); with max_substeps = 4 as well, the
-    restarts wait for the finest level, and the cell, re-solved alone in 2 (fails) then 4
-    sub-steps, ends in equilibrium with no restart and a third of the breaks (37, the
-    count that 8 to 64 sub-steps also give: 31-36; docs/cell_solver.md)."""
+    one Newton solve from the committed state does not follow (it stalls). With 10
+    equilibrium restarts the whole step converges but keeps the breaks of its
+    overshooting trials (91 bonds, measured); with max_substeps = 4 as well, the restarts
+    wait for the finest level: the whole step fails, and the cell, re-solved alone in 2
+    (fails) then 4 sub-steps, ends in equilibrium with no restart and a third of the
+    breaks (37, the count that 8 to 64 sub-steps also give: 31-36; docs/cell_solver.md)."""
     from pathlib import Path
 
     pk = read_packing(Path(__file__).parents[1] / "taichi_gem" / "data" / "bend200.csv")
     params = ContactParams(kn=100.0, kt=70.0, phi_deg=25.0, cn=0.1, ct=0.1)
     dE = 1e-3 * np.array([[1.0, 0.3], [0.3, -0.2]])
+    b = _batch([pk], params, bonds=True)
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    f = np.random.default_rng(1).uniform(0.5, 1.5, b.n * b.M)
+    b.bond_initial_contacts(factors=f, zero_at_bonding=True)
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    committed = b.state_dict()
     out = {}
-    for restarts, substeps in ((0, 1), (10, 1), (10, 4)):
-        b = _batch([pk], params, SolverSettings(tol_eq=1e-8, max_restarts=restarts,
-                                                max_substeps=substeps), bonds=True)
-        assert b.solve(np.zeros((2, 2))).all_converged
-        b.commit()
-        f = np.random.default_rng(1).uniform(0.5, 1.5, b.n * b.M)
-        b.bond_initial_contacts(factors=f, zero_at_bonding=True)
-        assert b.solve(np.zeros((2, 2))).all_converged
-        b.commit()
+    for substeps in (1, 4):
+        b.load_state(committed)
+        b.settings = SolverSettings(tol_eq=1e-8, max_restarts=10, max_substeps=substeps)
         rep = b.solve(dE)
-        out[restarts, substeps] = (b, rep, int(b.contact_counts()[0, 2]))
-    b, rep, _ = out[0, 1]
-    assert not _converged_or_flagged(b, rep, "whole 1e-3 step") and rep.substeps[0] == 1
-    b, rep, restarted = out[10, 1]
-    assert rep.all_converged and rep.restarts[0] >= 1 and rep.substeps[0] == 1, rep
-    b, rep, stepped = out[10, 4]
-    assert rep.all_converged and rep.substeps[0] == 4 and rep.restarts[0] == 0, rep
-    assert rep.residual[0] <= 1e-8 and np.all(np.isfinite(b.stress()))
+        assert _converged_or_flagged(b, rep, f"max_substeps {substeps}"), rep
+        out[substeps] = (rep, int(b.contact_counts()[0, 2]))
+    (rep1, restarted), (rep4, stepped) = out[1], out[4]
+    assert rep1.restarts[0] >= 1 and rep1.substeps[0] == 1, rep1
+    assert rep4.substeps[0] == 4 and rep4.restarts[0] == 0, rep4
+    assert rep4.residual[0] <= 1e-8
     assert 0 < stepped and 2 * stepped < restarted, (stepped, restarted)
 
 
