@@ -183,6 +183,7 @@ class CellMaterial:
         self.rescue_restarts = int(rescue_restarts)
         self.rescue_substeps = int(rescue_substeps)
         self._settings = None  # the batch's own settings while escalated
+        self._stage = -1  # the rescue stage in force (escalate)
         self.stats = CellStats()
         self.last_report = None
         self._trial_stress: np.ndarray | None = None
@@ -282,36 +283,42 @@ class CellMaterial:
     # ----------------------------------------------------------------- rescue
     def escalate(self) -> bool:
         """The last resort of a macro sub-step at the bisection floor (``on_floor`` of
-        :func:`macro.solve_path`): give every cell ``rescue_restarts`` equilibrium
-        restarts and ``rescue_substeps`` sub-steps (``solver.solve_step``) for the rest of
-        the load step, so that a cell whose arrangement collapses (a buckling force chain,
-        the last bonds of a tensile load path) is followed through the collapse instead
-        of stalling.
+        :func:`macro.solve_path`), in two stages for the rest of the load step, each
+        called by a failure at the floor: first every cell gets ``rescue_substeps``
+        sub-steps (a cell that fails its step is re-solved alone along it in smaller
+        steps: the path through a bond cascade, without the over-breaking of restarts),
+        then ``rescue_restarts`` equilibrium restarts as well (at the finest sub-step:
+        a cell whose arrangement collapses, e.g. a buckling force chain at a tiny strain,
+        is followed through the collapse). A stage whose grant is "none" (1 sub-step,
+        0 restarts) is skipped.
 
-        They are off in ordinary sub-steps because a restarted or sub-stepped trial costs
+        Both are off in ordinary sub-steps because a sub-stepped or restarted trial costs
         more solves, and bisection gets through most stalls more cheaply
         (docs/cell_solver.md). Call :meth:`relax` at the end of the load step.
 
         Returns
         -------
         bool
-            True if the rescue was switched on now; False if it already was (or it is
-            off, or the batch already has as much): the sub-step must then fail.
+            True if a stage was switched on now; False when there is none left: the
+            sub-step must then fail.
         """
-        st = self.batch.settings
-        more = replace(st, max_restarts=max(st.max_restarts, self.rescue_restarts),
-                       max_substeps=max(st.max_substeps, self.rescue_substeps))
-        if self._settings is not None or more == st:
-            return False
-        self._settings = st
-        self.batch.settings = more
-        self.stats.rescues += 1
-        return True
+        base = self.batch.settings if self._settings is None else self._settings
+        sub = replace(base, max_substeps=max(base.max_substeps, self.rescue_substeps))
+        stages = (sub, replace(sub, max_restarts=max(base.max_restarts, self.rescue_restarts)))
+        for k in range(self._stage + 1, len(stages)):
+            if stages[k] in (base, self.batch.settings):
+                continue  # this stage grants nothing new
+            self._settings, self._stage = base, k
+            self.batch.settings = stages[k]
+            self.stats.rescues += 1
+            return True
+        return False
 
     def relax(self) -> None:
         """Undo :meth:`escalate` (no-op if not escalated)."""
         if self._settings is not None:
             self.batch.settings, self._settings = self._settings, None
+        self._stage = -1
 
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:

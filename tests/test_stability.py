@@ -79,16 +79,18 @@ def test_near_singular_cell_collapses_by_restarts_and_reverts_bitwise(ti_runtime
 def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     """The macro model's last resort at the bisection floor (CellMaterial.escalate, the
     ``on_floor`` of macro.solve_path): the swollen cell above fails as a Gauss point
-    (MaterialFailure, restarts off); escalate() grants it the rescue restarts and the same
-    trial converges; a second escalate() has nothing more to give (False); relax() gives
-    the batch its own settings back; the rescue is counted."""
+    (MaterialFailure, restarts off); escalate() grants it the rescue restarts (sub-steps
+    off here: a zero step has nothing to cut) and the same trial converges; a second
+    escalate() has nothing more to give (False); relax() gives the batch its own settings
+    back; the rescue is counted. The default ladder is sub-steps, then restarts too."""
     from macro import MaterialFailure
     from taichi_gem.fe2 import CellMaterial
 
     pk = _rve200()
     swollen = Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)
     own = SolverSettings(tol_eq=1e-8, max_restarts=0)
-    mat = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=10)
+    mat = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=10,
+                       rescue_substeps=1)
     with pytest.raises(MaterialFailure, match="did not reach equilibrium"):
         mat.trial(np.zeros((1, 3)))
     mat.revert()
@@ -102,6 +104,14 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     off = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=0,
                        rescue_substeps=1)
     assert not off.escalate(), "rescue_restarts = 0 and rescue_substeps = 1: no rescue"
+    # the default ladder: sub-steps first, then restarts as well, then nothing
+    two = CellMaterial(mat.batch, prepare=False)
+    got = []
+    while two.escalate():
+        got.append((two.batch.settings.max_substeps, two.batch.settings.max_restarts))
+    assert got == [(8, 0), (8, 10)], got
+    two.relax()
+    assert two.batch.settings is own and two.stats.rescues == 2
 
 
 def test_substep_strains_compose_to_the_step_exactly():
