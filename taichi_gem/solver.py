@@ -469,12 +469,12 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     b = batch
     m = b.mask(mask).astype(bool)
     dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2)).copy()
-    level = np.where(m, b.cell_substeps, 1)
+    still = np.all(dE == 0, axis=(1, 2))  # nothing to cut: restarts at once
+    level = np.where(m & ~still, b.cell_substeps, 1)
     whole = m & (level <= 1)
     rep = _empty_report(b.C)
     levels = _levels(b.settings.max_substeps)
     last = levels[-1] if levels else 1  # the restarts, if any, come at the finest level
-    still = np.all(dE == 0, axis=(1, 2))  # nothing to cut: restarts at once
     if whole.any():
         _merge(rep, _solve_whole(b, dE, whole, still | (last == 1)), whole)
     kept = {int(k) for k in np.unique(level[m & (level > 1)])}

@@ -174,6 +174,11 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     b.cell_substeps[0] = 2
     assert b.solve(np.stack([dE, dE])).all_converged
     assert np.array_equal(b.stress()[0], sub) and np.array_equal(b.stress()[1], whole)
+    # a zero step has nothing to cut: the cell is solved whole even at level 2
+    rep = b.solve(np.stack([np.zeros((2, 2)), dE]))
+    assert rep.all_converged and list(rep.substeps) == [1, 1], rep.substeps
+    assert b.cell_substeps[0] == 2 and b.solve(np.stack([dE, dE])).all_converged
+    assert np.array_equal(b.stress()[0], sub)
     b.commit()
     n = pk.n
     assert np.max(np.abs(b.positions()[:n] - ref.positions())) <= 1e-12 * pk.cell.max()
