@@ -309,6 +309,11 @@ def _choice(t: _Table, key, options, default=...):
 
 _pos = (lambda v: v > 0, "must be > 0")
 _nonneg = (lambda v: v >= 0, "must be >= 0")
+
+
+def _within(lo, hi):
+    """(check, problem) of a value that must lie in [lo, hi]."""
+    return (lambda v: lo <= v <= hi, f"must lie in [{lo}, {hi}]")
 FIELD_NAMES = ("eps_vol", "dev_strain", "dev_stress", "mean_stress")  # scalar output fields
 
 
@@ -431,18 +436,13 @@ def _solver(source, data) -> SolverSpec:
                    problem="must lie in (0, 1)"),
         max_iter=t.get("max_iter", "int", 15, "iterations", *_pos),
         grow=t.get("grow", "float", 2.0, "", check=lambda v: v >= 1, problem="must be >= 1"),
-        max_bisections=t.get("max_bisections", "int", 6, "halvings",
-                             check=lambda v: 0 <= v <= 30, problem="must lie in [0, 30]"),
+        max_bisections=t.get("max_bisections", "int", 6, "halvings", *_within(0, 30)),
         initial_imbalance=t.get("initial_imbalance", "float", 0.05, "(of the reference force)",
-                                check=lambda v: 0 <= v <= 1, problem="must lie in [0, 1]"),
-        rescue_restarts=t.get("rescue_restarts", "int", 10, "restarts",
-                              check=lambda v: 0 <= v <= 100, problem="must lie in [0, 100]"),
-        rescue_substeps=t.get("rescue_substeps", "int", 8, "sub-steps",
-                              check=lambda v: 1 <= v <= 64, problem="must lie in [1, 64]"),
-        cell_substeps=t.get("cell_substeps", "int", 1, "sub-steps",
-                            check=lambda v: 1 <= v <= 64, problem="must lie in [1, 64]"),
-        backtracks=t.get("backtracks", "int", 0, "halvings",
-                         check=lambda v: 0 <= v <= 10, problem="must lie in [0, 10]"),
+                                *_within(0, 1)),
+        rescue_restarts=t.get("rescue_restarts", "int", 10, "restarts", *_within(0, 100)),
+        rescue_substeps=t.get("rescue_substeps", "int", 8, "sub-steps", *_within(1, 64)),
+        cell_substeps=t.get("cell_substeps", "int", 1, "sub-steps", *_within(1, 64)),
+        backtracks=t.get("backtracks", "int", 0, "halvings", *_within(0, 10)),
     )
     t.done()
     return spec

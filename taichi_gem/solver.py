@@ -468,7 +468,7 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     """
     b = batch
     m = b.mask(mask).astype(bool)
-    dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2)).copy()
+    dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2))
     still = np.all(dE == 0, axis=(1, 2))  # nothing to cut: restarts at once
     level = np.where(m & ~still, b.cell_substeps, 1)
     whole = m & (level <= 1)
