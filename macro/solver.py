@@ -89,6 +89,10 @@ class StepResult:
         Why the step ended.
     load_factor : float or None
         Set by :func:`solve_path`.
+    attempt : (n_dofs,) array or None
+        The displacement of the last Newton iterate, also when the material failed there
+        (then ``state`` is the trial before it): where Newton tried to go. Path following
+        (:mod:`macro.control`) picks its controlled point from it.
     """
 
     converged: bool
@@ -100,6 +104,7 @@ class StepResult:
     reference: float
     message: str
     load_factor: float | None = None
+    attempt: np.ndarray | None = None
 
     @property
     def u(self) -> np.ndarray:
@@ -232,7 +237,7 @@ def solve_step(
         uatol = 1e-12 * float(np.ptp(mesh.nodes, axis=0).max())  # mm
 
     def result(ok, st, r, ref, msg, its):
-        return StepResult(ok, st, r, f_ext, its, tuple(history), ref, msg)
+        return StepResult(ok, st, r, f_ext, its, tuple(history), ref, msg, attempt=u.copy())
 
     # predictor with the committed tangent
     R = assemble_internal_force(quad, state.stress, thickness) - f_ext
@@ -247,9 +252,9 @@ def solve_step(
     u[free] += du_f
     iterations, modified, halved = 1, 0, 0
     du_last = None  # the correction that led to u (None for the predictor)
+    trial = state  # the last trial the material produced (returned if a later one fails)
     while True:
         E_step = gauss_strain(quad, u - state.u)
-        trial = state
         try:
             stress, tangent = material.trial(E_step)
         except MaterialFailure as err:
@@ -307,6 +312,7 @@ def solve_path(
     callback: Callable[[float, StepResult], None] | None = None,
     on_floor: Callable[[], bool] | None = None,
     quad: Quadrature | None = None,
+    follow: int = 0,
     **newton,
 ) -> PathResult:
     """Run a sequence of load factors with automatic step bisection.
@@ -338,9 +344,16 @@ def solve_path(
         tried again at the same size; False (or no ``on_floor``) raises. It is called again
         at every later floor, so it must return False once it has nothing more to try.
     quad : Quadrature, optional
+    follow : int
+        Path following past a snap-back (:func:`macro.control.follow`): when a sub-step
+        fails at the floor, up to this many sub-steps per load step are taken under indirect
+        displacement control of the Gauss point whose strain the failed Newton drove, and
+        the load factor comes out (it may go back); displacement control resumes once the
+        load factor is past the one that failed. It comes before ``on_floor``, which is
+        then the last resort of a controlled step at its own floor. 0: off.
     **newton
         Passed to :func:`solve_step` (``thickness``, ``rtol``, ``atol``, ``utol``, ``uatol``,
-        ``max_iter``).
+        ``max_iter``, ``backtracks``).
 
     Returns
     -------
@@ -361,30 +374,49 @@ def solve_path(
     load_at = loading.scaled if isinstance(loading, Loads) else loading
     state = initial_state(mesh, material, quad) if state is None else state
     lam, results, substeps, bisections = float(start), [], [], 0
+
+    def committed(res, lam_new):
+        nonlocal state
+        material.commit()
+        res = replace(res, load_factor=lam_new)
+        state = res.state
+        substeps.append(res)
+        if callback is not None:
+            callback(lam_new, res)
+        return res
+
     for i, target in enumerate(map(float, factors)):
         span = target - lam
         floor = abs(span) / 1024 if min_step is None else float(min_step)
-        dlam = span
+        size = abs(span)  # the next sub-step's length; its sign is that of target - lam
+        followed = 0
         while True:
             remaining = target - lam
-            last = abs(dlam) >= abs(remaining)
-            dlam = remaining if last else dlam
+            last = size >= abs(remaining)
+            dlam = remaining if last else float(np.copysign(size, remaining))
             res = solve_step(mesh, material, state, load_at(lam + dlam), quad=quad, **newton)
             if res.converged:
-                material.commit()
-                lam = target if last else lam + dlam
-                res = replace(res, load_factor=lam)
-                state = res.state
-                substeps.append(res)
-                if callback is not None:
-                    callback(lam, res)
+                res = committed(res, target if last else lam + dlam)
+                lam = res.load_factor
                 if last:
                     results.append(res)
                     break
-                dlam *= grow
+                size *= grow
                 continue
             material.revert()
-            at_floor = abs(dlam) / 2 < floor or span == 0
+            at_floor = size / 2 < floor or span == 0
+            if at_floor and follow > followed and span != 0:
+                from macro.control import follow as follow_path
+
+                state, lam, subs, cuts = follow_path(
+                    mesh, material, load_at, state, lam, lam + dlam, res, quad=quad,
+                    max_steps=follow - followed, grow=grow, on_floor=on_floor,
+                    callback=callback, newton=newton)
+                substeps.extend(subs)
+                bisections += cuts
+                followed += len(subs)
+                size = max(floor, min(size, abs(target - lam)))
+                continue
             if at_floor and on_floor is not None and on_floor():
                 continue  # the material tries harder: the same sub-step again
             bisections += 1
@@ -397,5 +429,5 @@ def solve_path(
                     f"{dlam / 2:.3g} is below the floor {floor:.3g}; last residual {last_r}: "
                     f"{res.message}"
                 )
-            dlam /= 2
+            size /= 2
     return PathResult(tuple(results), tuple(substeps), bisections, state)

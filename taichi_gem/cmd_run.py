@@ -376,7 +376,8 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
             try:
                 pr = advance(mesh, material, loading, state, lam, target, quad=quad,
                              max_bisections=sv.max_bisections, grow=sv.grow, step=k,
-                             on_substep=lambda f, r: subs.append(r), **newton)
+                             follow=sv.path_following, on_substep=lambda f, r: subs.append(r),
+                             **newton)
             except CoupledError as exc:
                 status("failed", k - 1, lam, str(exc))
                 return RunSummary("failed", done, k - 1, lam, str(exc), out)

@@ -558,7 +558,8 @@ def equilibrate_initial(mesh, material, loading: Callable[[float], Loads], *,
 
 def advance(mesh, material, loading: Callable[[float], Loads], state: State, start: float,
             target: float, *, quad: Quadrature | None = None, max_bisections: int = 6,
-            grow: float = 2.0, on_substep=None, step: int | None = None, **newton):
+            grow: float = 2.0, on_substep=None, step: int | None = None, follow: int = 0,
+            **newton):
     """One load step ``start -> target`` with automatic bisection (``macro.solve_path``).
 
     Parameters
@@ -572,6 +573,10 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
         ``on_substep(load_factor, StepResult)`` after every committed sub-step.
     step : int, optional
         Load step number, for the error message.
+    follow : int
+        Path following past a snap-back (``macro.solve_path``, :mod:`macro.control`): at
+        the floor, up to this many sub-steps under indirect displacement control of the
+        Gauss point that softened most, before the rescue. 0: off.
     **newton
         ``rtol``, ``utol``, ``atol``, ``uatol``, ``max_iter``, ``thickness``.
 
@@ -594,7 +599,8 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
     try:
         return solve_path(mesh, material, loading, [float(target)], state=state,
                           start=float(start), min_step=floor, grow=grow, callback=on_substep,
-                          on_floor=getattr(material, "escalate", None), quad=quad, **newton)
+                          on_floor=getattr(material, "escalate", None), quad=quad,
+                          follow=follow, **newton)
     except RuntimeError as exc:
         msg = str(exc)
         at = msg.find("failed at")

@@ -131,6 +131,7 @@ class SolverSpec:
     rescue_substeps: int = 8
     cell_substeps: int = 1
     backtracks: int = 0
+    path_following: int = 0
 
 
 @dataclass(frozen=True)
@@ -443,6 +444,8 @@ def _solver(source, data) -> SolverSpec:
         rescue_substeps=t.get("rescue_substeps", "int", 8, "sub-steps", *_within(1, 64)),
         cell_substeps=t.get("cell_substeps", "int", 1, "sub-steps", *_within(1, 64)),
         backtracks=t.get("backtracks", "int", 0, "halvings", *_within(0, 10)),
+        path_following=t.get("path_following", "int", 0, "controlled sub-steps",
+                             *_within(0, 10000)),
     )
     t.done()
     return spec

@@ -98,6 +98,8 @@ BAD = [
     ("[solver]", "[solver]\ncell_substeps = 0", r"cell_substeps = 0 sub-steps: must lie in \[1, 64\]"),
     ("[solver]", "[solver]\nrescue_substeps = 65", r"rescue_substeps = 65 sub-steps: must lie"),
     ("[solver]", "[solver]\nbacktracks = 11", r"backtracks = 11 halvings: must lie in \[0, 10\]"),
+    ("[solver]", "[solver]\npath_following = -1",
+     r"path_following = -1 controlled sub-steps: must lie in"),
     ("[cells]", "[cells]\npcg_rtol = 1.5", r"pcg_rtol = 1.5 .*must lie in \(0, 1\)"),
     ("[run]", "[runs]", r"unknown table or key 'runs'"),
     ('packing = "hexagonal"', 'packing = "missing.csv"', r"packing = 'missing.csv'.*no such"),
@@ -261,6 +263,24 @@ def test_backtracks_reach_the_macro_newton(ti_runtime, tmp_path, monkeypatch):
     run_scene(load_scene(scene_file(tmp_path, text)), tmp_path / "o", progress=False,
               stop_after=1)
     assert seen and set(seen) == {2}, seen
+
+
+def test_follow_reaches_the_path(ti_runtime, tmp_path, monkeypatch):
+    import taichi_gem.fe2
+    from taichi_gem.cmd_run import run_scene
+
+    seen = []
+    real = taichi_gem.fe2.solve_path
+
+    def spy(*args, **kw):
+        seen.append(kw.get("follow"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(taichi_gem.fe2, "solve_path", spy)
+    text = TINY.replace("[solver]", "[solver]\npath_following = 7")
+    run_scene(load_scene(scene_file(tmp_path, text)), tmp_path / "o", progress=False,
+              stop_after=1)
+    assert seen == [7], seen
 
 
 def test_run_errors_are_one_line(ti_runtime, tmp_path, capsys):
