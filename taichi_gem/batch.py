@@ -189,7 +189,6 @@ class CellBatch:
         self.bicg_state = _vec(C, 6, f)  # BiCGSTAB (rho, rho_prev, alpha, omega, |b|, relres)
         self.bicg_conv = _sca(C, ti.i32)
         self.bicg_iters = _sca(C, ti.i32)
-        self.bicg_rtol = _sca(C, f)  # BiCGSTAB relative tolerance per cell
         self.fire_coef = _vec(C, 3, f)  # FIRE per-cell (a, b, dt)
         self.shift.fill(0)
         self.drift = _sca(C, f)

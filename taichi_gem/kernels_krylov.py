@@ -146,7 +146,7 @@ def _kt_row(i, c, kn: ti.template(), reg, shift: ti.template(), e_cnt: ti.templa
 @ti.kernel
 def bicg_kt_first(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
-    active: ti.types.ndarray(), rtol: ti.types.ndarray(), st: ti.types.ndarray(),
+    active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
     Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
     r: ti.types.ndarray(), rhat: ti.types.ndarray(), p: ti.types.ndarray(),
@@ -155,7 +155,7 @@ def bicg_kt_first(
 ):
     """p = r + beta (p - omega v), beta = (rho / rho_prev)(alpha / omega); phat = Minv p;
     v = K_T phat; alpha = rho / (rhat . v); s = r - alpha v; x += alpha phat; a cell whose
-    |s| <= rtol[c] |b| converges here (or breaks down when rhat . v = 0)."""
+    |s| <= rtol |b| converges here (or breaks down when rhat . v = 0)."""
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -184,7 +184,7 @@ def bicg_kt_first(
             relres = ti.sqrt(ss) / k[4]
             st[c] = ti.Vector([k[0], k[1], alpha, k[3], k[4], relres])
             iters[c] += 1
-            if relres <= rtol[c]:
+            if relres <= rtol:
                 conv[c] = 1
                 active[c] = 0
             elif rv == 0.0:
@@ -194,7 +194,7 @@ def bicg_kt_first(
 @ti.kernel
 def bicg_kt_second(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
-    active: ti.types.ndarray(), rtol: ti.types.ndarray(), st: ti.types.ndarray(),
+    active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
     Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
     s: ti.types.ndarray(), z: ti.types.ndarray(), t: ti.types.ndarray(),
@@ -202,8 +202,7 @@ def bicg_kt_second(
     conv: ti.types.ndarray(),
 ):
     """z = Minv s; t = K_T z; omega = (t . s)/(t . t); x += omega z; r = s - omega t;
-    rho_new = rhat . r; converged when |r| <= rtol[c] |b|, broken down when rho or omega
-    is 0."""
+    rho_new = rhat . r; converged when |r| <= rtol |b|, broken down when rho or omega is 0."""
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
             z[i] = Minv[i] @ s[i]
@@ -230,7 +229,7 @@ def bicg_kt_second(
                 rho += rhat[i].dot(ri)
             relres = ti.sqrt(rr) / k[4]
             st[c] = ti.Vector([rho, k[0], k[2], omega, k[4], relres])
-            if relres <= rtol[c]:
+            if relres <= rtol:
                 conv[c] = 1
                 active[c] = 0
             elif rho == 0.0 or omega == 0.0:

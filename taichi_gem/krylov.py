@@ -132,8 +132,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     ``op`` must be the exact Jacobian (kind 'KT', the only non-symmetric operator): its
     matvec is fused into the iteration. The per-cell scalars live on the device
     (:func:`kernels_krylov.bicg_init`, ``bicg_kt_first``, ``bicg_kt_second``): two launches
-    per iteration; the host polls only the cells' active flags. ``rtol`` is a scalar or one
-    tolerance per cell, (C,).
+    per iteration; the host polls only the cells' active flags.
     """
     if op.kind != "KT":
         raise ValueError(f"bicgstab takes the exact Jacobian (kind 'KT'), got {op.kind!r}")
@@ -143,8 +142,6 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     phat = w["q"]
     mask = np.asarray(mask, dtype=bool)
     st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
-    b.bicg_rtol.from_numpy(np.broadcast_to(np.asarray(rtol, dtype=b.npf), (b.C,)).copy())
-    rtol = b.bicg_rtol
     b.set_active(mask)
     kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters)
     b.forget_active()  # bicg_init and the iterations clear the flags of converged cells

@@ -79,18 +79,7 @@ class SolverSettings:
         Relative residual reduction asked of each inner Krylov solve (inexact Newton).
         A loose 0.3 is both faster and more robust than 1e-3 on frictional cells
         (measured: five 5e-4 compression steps on 64 cells, 3.3 s vs 21.8 s, and 1e-3
-        failed one step); the outer tolerance tol_eq alone sets the accuracy. With
-        ``forcing`` it is the loosest tolerance, the one of the first iterations.
-    forcing : float
-        Adaptive inner tolerance (Eisenstat & Walker 1996, choice 2 without the square):
-        each cell's Krylov tolerance is ``forcing * rho`` with ``rho`` the ratio of its
-        last two residuals (max disk residual / mean contact force), clipped to
-        ``[0.5 tol_eq / residual, pcg_rtol]``: loose while contacts still change status,
-        tighter once the iteration converges (where the problem is nearly linear and a
-        better direction saves an outer iteration), never more than what reaches tol_eq.
-        0 keeps ``pcg_rtol`` in every iteration. Measured on the 200-disk cell, one 1e-4
-        increment: 12 -> 8 outer iterations for the same 50 Krylov iterations
-        (docs/benchmarks.md).
+        failed one step); the outer tolerance tol_eq alone sets the accuracy.
     tangent_rtol : float
         Relative residual of the three condensation solves for the tangent C.
     max_newton : int
@@ -148,7 +137,6 @@ class SolverSettings:
     tol_eq: float = 1e-8
     tol_stall: float = 1e-3
     pcg_rtol: float = 0.3
-    forcing: float = 0.0
     tangent_rtol: float = 1e-8
     max_newton: int = 200
     max_krylov: int = 100
@@ -171,8 +159,6 @@ class SolverSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"solver setting {name} must be a positive number, got {v!r}")
-        if not (isinstance(self.forcing, (int, float)) and 0 <= self.forcing < 1):
-            raise ValueError(f"solver setting forcing must lie in [0, 1), got {self.forcing!r}")
         for name in ("line_search", "max_relax", "max_restarts"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):

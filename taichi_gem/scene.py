@@ -42,8 +42,6 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from taichi_gem.params import SolverSettings
-
 __all__ = [
     "Scene",
     "RunSpec",
@@ -117,7 +115,6 @@ class CellSpec:
     tol_eq: float = 1e-8
     max_newton: int = 200
     pcg_rtol: float = 0.3
-    krylov_forcing: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -422,9 +419,6 @@ def _cells(source, data, base: Path) -> CellSpec:
         max_newton=t.get("max_newton", "int", 200, "iterations", *_pos),
         pcg_rtol=t.get("pcg_rtol", "float", 0.3, "(of the Newton residual)",
                        check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
-        krylov_forcing=t.get("krylov_forcing", "float", SolverSettings.forcing,
-                             "(of the last residual reduction)", check=lambda v: 0 <= v < 1,
-                             problem="must lie in [0, 1)"),
     )
     if spec.bonds != "none" and spec.cn_MPa == 0 and spec.ct_MPa == 0:
         t.fail("bonds", spec.bonds, "needs a bond strength: cn_MPa or ct_MPa > 0")

@@ -47,7 +47,6 @@ TANGENT_KRYLOV = 20  # the condensation solves (tight tolerance) get this many t
 TANGENT_RTOL_EPS = 1000.0
 ESCAPE_AFTER = 4  # consecutive rejected steps before one is taken regardless
 PTC_MAX = 1e3  # largest shift (x kn): steps of about residual / (1000 kn)
-ETA_MIN = 1e-6  # tightest adaptive Krylov tolerance (settings.forcing)
 
 
 class CellTooSmall(ValueError):
@@ -305,26 +304,6 @@ def set_step(batch, dE, mask) -> None:
     b.dE.from_numpy(b.dE_np.astype(b.npf))
 
 
-def forcing_terms(st, ratio, ratio_prev) -> np.ndarray:
-    """Per-cell Krylov tolerance of the next Newton direction, (C,) (``settings.forcing``).
-
-    ``forcing * ratio / ratio_prev`` (the last residual reduction; ``pcg_rtol`` where
-    there is none yet or the residual grew), clipped to ``[0.5 tol_eq / ratio, pcg_rtol]``
-    so that no solve asks for more than the outer tolerance needs, and never below
-    ``ETA_MIN``.
-    """
-    eta = np.full(ratio.shape, float(st.pcg_rtol))
-    if st.forcing <= 0:
-        return eta
-    with np.errstate(all="ignore"):
-        rho = ratio / ratio_prev
-        need = 0.5 * st.tol_eq / ratio
-    ok = np.isfinite(rho) & (rho > 0)
-    eta[ok] = np.minimum(st.forcing * rho[ok], st.pcg_rtol)
-    floor = np.where(np.isfinite(need), need, 0.0)
-    return np.clip(np.maximum(eta, floor), ETA_MIN, st.pcg_rtol)
-
-
 def _damp(cells, sigma) -> None:
     """After a failed step: grow the pseudo-time shift (shorter, more dissipative step)."""
     sigma[cells] = np.minimum(sigma[cells] * PTC_GROW, PTC_MAX)
@@ -361,7 +340,6 @@ def equilibrate(batch, mask=None) -> StepReport:
     x = b.work["x"]
     update_contacts(b, act)
     ratio, bad = _ratios(b, act)
-    ratio_prev = np.full(C, np.nan)  # the residual ratio at the last Newton direction
     for it in range(st.max_newton + 1):
         done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + b.force_noise)
         resid[act] = ratio[act]
@@ -385,7 +363,6 @@ def equilibrate(batch, mask=None) -> StepReport:
                 ratio[again], bad[again] = r5[again], b5[again]
                 sigma[again] = st.ptc_min
                 rejected[again] = 0
-                ratio_prev[again] = np.nan
                 for h in history:
                     h[again] = np.nan
                 stalled &= ~again
@@ -401,9 +378,7 @@ def equilibrate(batch, mask=None) -> StepReport:
         iters[act] += 1
         # direction: (K_T + sigma kn I) d = residual, by BiCGSTAB
         prepare_operators(b, act, st.newton_slip_reg, sigma)
-        eta = forcing_terms(st, ratio, ratio_prev)
-        ratio_prev = np.where(act, ratio, ratio_prev)
-        kr = bicgstab(b, op_t, b.res, x, act, eta, st.max_krylov)
+        kr = bicgstab(b, op_t, b.res, x, act, st.pcg_rtol, st.max_krylov)
         kry[act] += kr.iterations[act]
         go = act & kr.converged
         _damp(act & ~kr.converged, sigma)

@@ -160,18 +160,16 @@ def test_equilibrium_and_symmetry_at_every_converged_step(ti_runtime):
         b.commit()
 
 
-@pytest.mark.parametrize("forcing", [0.0, 0.5])
-def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime, forcing):
-    settings = SolverSettings(tol_eq=1e-11, tangent_rtol=1e-12, forcing=forcing)
+def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
     a = jammed_hex(6, 6, seed=6)
     others = [jammed_hex(4, 6, seed=7), hexagonal_packing(4, 4, 0.5), jammed_hex(8, 6, seed=8)]
     params = [ContactParams(), ContactParams(kn=80.0, kt=20.0, phi_deg=10.0),
               ContactParams(), ContactParams(phi_deg=40.0)]
     dE = -3e-4 * U22 + 2e-4 * U12
-    alone = equilibrated([a], settings=settings)
+    alone = equilibrated([a])
     alone.solve(dE)
     mixed = equilibrated([others[0], a, others[1], others[2]],
-                         [params[1], params[0], params[2], params[3]], settings=settings)
+                         [params[1], params[0], params[2], params[3]])
     steps = np.zeros((4, 2, 2))
     steps[:] = 5e-4 * U11  # different loads for the other cells
     steps[1] = dE
@@ -180,27 +178,6 @@ def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime, forcing):
     sl = mixed.cell_slice(1)
     assert np.array_equal(alone.du.to_numpy(), mixed.du.to_numpy()[sl]), "du depends on the batch"
     assert np.array_equal(alone.tangent()[0], mixed.tangent()[1]), "tangent depends on the batch"
-
-
-def test_adaptive_forcing_saves_outer_iterations_not_accuracy(ti_runtime):
-    """settings.forcing (per-cell Eisenstat-Walker tolerance) against the fixed pcg_rtol on
-    the shipped 200-disk cell, one 1e-4 compression increment to tol_eq = 1e-8: the same
-    stress to 1e-7 of its size, at least 4 fewer outer iterations (measured 12 -> 6) and
-    no more than 10 % more Krylov iterations (50 -> 53)."""
-    from taichi_gem.generate import default_packing_path
-    from taichi_gem.packing import read_packing
-
-    p = read_packing(default_packing_path())
-    out = {}
-    for forcing in (0.0, 0.5):
-        b = equilibrated([p], settings=SolverSettings(tol_eq=1e-8, forcing=forcing))
-        rep = b.solve(-1e-4 * U22)
-        assert rep.all_converged
-        out[forcing] = (int(rep.iterations[0]), int(rep.krylov_iterations[0]), b.stress()[0])
-    (n0, k0, s0), (n1, k1, s1) = out[0.0], out[0.5]
-    assert np.abs(s1 - s0).max() <= 1e-7 * np.abs(s0).max(), (s0, s1)
-    assert n1 <= n0 - 4, (n0, n1)
-    assert k1 <= 1.1 * k0, (k0, k1)
 
 
 def test_same_inputs_same_outputs(ti_runtime):
