@@ -41,7 +41,7 @@ def add_arguments(p):
     p.add_argument("name", choices=EXAMPLES, help="which example")
     p.add_argument("--full", action="store_true",
                    help="the paper's size (biaxial: 8 x 16 elements, 24 steps instead of the "
-                        "reduced 1 x 2 elements, 12 steps; bending: 16 x 4 elements instead "
+                        "reduced 1 x 2 elements, 12 steps; bending: 8 x 2 elements instead "
                         "of 4 x 1)")
     p.add_argument("--pressures", default=None,
                    help="biaxial only: confining pressures, MPa, comma-separated (default "
