@@ -41,7 +41,7 @@ def run(args) -> int:
 
     direction = _triple(args.strain)
     params = ContactParams(kn=args.kn, kt=args.kt, phi_deg=args.phi, cn=args.cn, ct=args.ct)
-    settings = SolverSettings(tol_eq=args.tol)
+    settings = SolverSettings(tol_eq=args.tol, tangent_rtol=1e-10)  # TANGENT.csv is a result
     packing = read_packing(args.packing, cell=args.cell)
     rt = taichi_gem.init(arch=args.arch, precision=args.precision)
     from tqdm import tqdm

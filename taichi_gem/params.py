@@ -81,7 +81,15 @@ class SolverSettings:
         (measured: five 5e-4 compression steps on 64 cells, 3.3 s vs 21.8 s, and 1e-3
         failed one step); the outer tolerance tol_eq alone sets the accuracy.
     tangent_rtol : float
-        Relative residual of the three condensation solves for the tangent C.
+        Relative residual of the three condensation solves for the tangent C (default
+        1e-8: C to about 1e-9 of its size). 1e-5 gives C to 1e-6 (measured: 9.8e-7
+        against a 1e-12 solve, 200-disk cell after two mixed steps) in 30 % less time
+        (512 cells: 3.75 s vs 5.36 s per tangent, against 2.9 s for the equilibrium
+        solve), with the same macro Newton counts where no step is cut. It is not the
+        default because, through different bisections, it moves the examples' curves:
+        the README biaxial run 18 % faster, its deviators within 1.4 %, but the reduced
+        bending's post-peak load by 15 % (docs/benchmarks.md). Scene key ``[cells]
+        tangent_rtol``.
     max_newton : int
         Outer (projection / residual) iterations per step before a cell is declared
         not converged.

@@ -115,6 +115,7 @@ class CellSpec:
     tol_eq: float = 1e-8
     max_newton: int = 200
     pcg_rtol: float = 0.3
+    tangent_rtol: float = 1e-8
 
 
 @dataclass(frozen=True)
@@ -419,6 +420,8 @@ def _cells(source, data, base: Path) -> CellSpec:
         max_newton=t.get("max_newton", "int", 200, "iterations", *_pos),
         pcg_rtol=t.get("pcg_rtol", "float", 0.3, "(of the Newton residual)",
                        check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
+        tangent_rtol=t.get("tangent_rtol", "float", 1e-8, "(of the condensation residual)",
+                           check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
     )
     if spec.bonds != "none" and spec.cn_MPa == 0 and spec.ct_MPa == 0:
         t.fail("bonds", spec.bonds, "needs a bond strength: cn_MPa or ct_MPa > 0")

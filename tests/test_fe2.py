@@ -24,7 +24,8 @@ from taichi_gem.params import ContactParams, SolverSettings
 FRICTION = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
 
 
-def cells(packing, n_gp, params=FRICTION, settings=SolverSettings(tol_eq=1e-10), **kw):
+def cells(packing, n_gp, params=FRICTION,
+          settings=SolverSettings(tol_eq=1e-10, tangent_rtol=1e-10), **kw):
     from taichi_gem.fe2 import make_cells
 
     return make_cells(packing, n_gp, params, settings, **kw)

@@ -101,6 +101,7 @@ BAD = [
     ("[solver]", "[solver]\npath_following = -1",
      r"path_following = -1 controlled sub-steps: must lie in"),
     ("[cells]", "[cells]\npcg_rtol = 1.5", r"pcg_rtol = 1.5 .*must lie in \(0, 1\)"),
+    ("[cells]", "[cells]\ntangent_rtol = 0", r"tangent_rtol = 0 .*must lie in \(0, 1\)"),
     ("[run]", "[runs]", r"unknown table or key 'runs'"),
     ('packing = "hexagonal"', 'packing = "missing.csv"', r"packing = 'missing.csv'.*no such"),
     ("steps = [2, 2]", 'steps = [2, 2]\nunload = "top"',
@@ -234,9 +235,10 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     from taichi_gem.cmd_run import build_problem
 
     text = TINY.replace("[solver]", "[solver]\nrescue_restarts = 3").replace(
-        'bonds = "initial"', 'bonds = "initial"\npcg_rtol = 0.1')
+        'bonds = "initial"', 'bonds = "initial"\npcg_rtol = 0.1\ntangent_rtol = 1e-5')
     mat = build_problem(load_scene(scene_file(tmp_path, text))).material
     assert mat.rescue_restarts == 3 and mat.batch.settings.pcg_rtol == 0.1
+    assert mat.batch.settings.tangent_rtol == 1e-5
     assert mat.batch.settings.max_restarts == 0, "restarts stay off until the rescue"
     assert mat.rescue_substeps == 8 and mat.batch.settings.max_substeps == 1, "only in the rescue"
     text = TINY.replace("[solver]", "[solver]\ncell_substeps = 4\nrescue_substeps = 16")
