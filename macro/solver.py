@@ -404,7 +404,7 @@ def solve_path(
                 size *= grow
                 continue
             material.revert()
-            at_floor = size / 2 < floor or span == 0
+            at_floor = abs(dlam) / 2 < floor or span == 0
             if at_floor and follow > followed and span != 0:
                 from macro.control import follow as follow_path
 
@@ -429,5 +429,5 @@ def solve_path(
                     f"{dlam / 2:.3g} is below the floor {floor:.3g}; last residual {last_r}: "
                     f"{res.message}"
                 )
-            size /= 2
+            size = abs(dlam) / 2  # half the step that failed (it may have been the remainder)
     return PathResult(tuple(results), tuple(substeps), bisections, state)

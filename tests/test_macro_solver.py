@@ -250,6 +250,30 @@ def test_bisection_recovers_and_commits_only_converged_steps():
     assert np.allclose(material.stress, reference.stress, atol=1e-12), "committed stress differs"
 
 
+def test_a_failed_remainder_is_halved_not_tried_again():
+    """After a success the sub-step grows past what is left of the load step; when that
+    remainder fails, the next try is half the remainder, not the remainder again (the same
+    failing computation). Attempts 1 and 3 fail: 1.0 (fail), 0.5, 0.5 (fail), 0.25, 0.25."""
+    mesh, loading = sheared_block()
+    material = Fragile(mesh.n_gp, limit=np.inf)
+    state = initial_state(mesh, material)
+    sizes, calls = [], [0]
+    trial = material.trial
+
+    def flaky(E_step):
+        calls[0] += 1
+        sizes.append(float(np.abs(E_step).max()))
+        if calls[0] in (1, 3):
+            raise MaterialFailure("flaky")
+        return trial(E_step)
+
+    material.trial = flaky
+    path = solve_path(mesh, material, loading, [1.0], state=state)
+    full = sizes[0]
+    np.testing.assert_allclose(np.array(sizes) / full, [1.0, 0.5, 0.5, 0.25, 0.25], rtol=1e-12)
+    assert path.bisections == 2 and path.results[-1].load_factor == 1.0
+
+
 def test_on_floor_is_the_last_resort_and_retries_the_same_substep():
     """A material that fails every sub-step until it is told to try harder: on_floor is
     called only once bisection has reached the floor, the failed sub-step is retried at
