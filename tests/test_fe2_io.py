@@ -249,40 +249,29 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     assert mat.batch.settings.max_substeps == 4
 
 
-def test_backtracks_reach_the_macro_newton(ti_runtime, tmp_path, monkeypatch):
-    import macro.solver
+@pytest.mark.parametrize("module, func, kw, line, value", [
+    ("macro.solver", "solve_step", "backtracks", "backtracks = 2", 2),
+    ("taichi_gem.fe2", "solve_path", "follow", "path_following = 7", 7),
+])
+def test_solver_keys_reach_the_newton_and_the_path(ti_runtime, tmp_path, monkeypatch, module,
+                                                   func, kw, line, value):
+    import importlib
+
     from taichi_gem.cmd_run import run_scene
 
+    mod = importlib.import_module(module)
     seen = []
-    real = macro.solver.solve_step
+    real = getattr(mod, func)
 
-    def spy(*args, **kw):
-        seen.append(kw.get("backtracks"))
-        return real(*args, **kw)
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get(kw))
+        return real(*args, **kwargs)
 
-    monkeypatch.setattr(macro.solver, "solve_step", spy)
-    text = TINY.replace("[solver]", "[solver]\nbacktracks = 2")
+    monkeypatch.setattr(mod, func, spy)
+    text = TINY.replace("[solver]", f"[solver]\n{line}")
     run_scene(load_scene(scene_file(tmp_path, text)), tmp_path / "o", progress=False,
               stop_after=1)
-    assert seen and set(seen) == {2}, seen
-
-
-def test_follow_reaches_the_path(ti_runtime, tmp_path, monkeypatch):
-    import taichi_gem.fe2
-    from taichi_gem.cmd_run import run_scene
-
-    seen = []
-    real = taichi_gem.fe2.solve_path
-
-    def spy(*args, **kw):
-        seen.append(kw.get("follow"))
-        return real(*args, **kw)
-
-    monkeypatch.setattr(taichi_gem.fe2, "solve_path", spy)
-    text = TINY.replace("[solver]", "[solver]\npath_following = 7")
-    run_scene(load_scene(scene_file(tmp_path, text)), tmp_path / "o", progress=False,
-              stop_after=1)
-    assert seen == [7], seen
+    assert seen and set(seen) == {value}, seen
 
 
 def test_run_errors_are_one_line(ti_runtime, tmp_path, capsys):
