@@ -41,7 +41,8 @@ from macro.bc import constrained_dofs, external_force
 from macro.elements import Quadrature, gauss_strain
 from macro.material import MaterialFailure
 
-__all__ = ["AffineLoads", "LocalControl", "local_control", "solve_step_controlled"]
+__all__ = ["AffineLoads", "LocalControl", "follow", "local_control", "softest_point",
+           "solve_step_controlled", "strain_norm", "tangent_rate"]
 
 
 class AffineLoads:
@@ -150,7 +151,7 @@ def softest_point(quad: Quadrature, du: np.ndarray, trial_tangent: np.ndarray,
     Returns
     -------
     gp : int
-        argmin of ``s`` (None-like -1 if ``du`` has no strain anywhere).
+        argmin of ``s`` (-1 if ``du`` strains no point).
     s : float
         Its ratio.
     """
