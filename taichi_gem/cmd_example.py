@@ -74,6 +74,10 @@ def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
     data["run"]["title"] = f"biaxial {pressure:g} MPa" + ("" if full else " (reduced)")
     if size is None and not full:
         size = (REDUCED["nx"], REDUCED["ny"], REDUCED["steps"])
+    if not full:
+        # few Gauss points: a stalled cell is cheaper to bisect with the whole mesh than to
+        # sub-step in every trial (docs/examples.md, the full run's cell_substeps)
+        data["solver"]["cell_substeps"] = 1
     if size is not None:
         n_full = data["path"]["steps"]
         data["mesh"]["nx"], data["mesh"]["ny"], data["path"]["steps"] = (int(v) for v in size)
