@@ -34,12 +34,12 @@ linear, so it holds to rounding after the first update.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse.linalg as spla
 
 from macro.assembly import assemble_internal_force, assemble_stiffness
 from macro.bc import constrained_dofs, external_force
 from macro.elements import Quadrature, gauss_strain
 from macro.material import MaterialFailure
+from macro.solver import State, StepResult, _factor
 
 __all__ = ["AffineLoads", "LocalControl", "follow", "local_control", "softest_point",
            "solve_step_controlled", "strain_norm", "tangent_rate"]
@@ -166,27 +166,22 @@ def softest_point(quad: Quadrature, du: np.ndarray, trial_tangent: np.ndarray,
     return g, float(ratio[g])
 
 
-def _factor(K, free):
-    """LU of ``K_ff``; None if singular."""
-    try:
-        with np.errstate(all="ignore"):
-            return spla.splu(K[free][:, free].tocsc())
-    except RuntimeError:  # "Factor is exactly singular"
-        return None
+def _load_rate(lu, K, loads: AffineLoads, free) -> np.ndarray:
+    """Free part of ``du/dlambda``: ``K_ff^-1 (fhat_f - K_fd ubar)`` with ``lu`` the LU of
+    ``K_ff`` (the response to a unit load factor, prescribed dofs moving along)."""
+    with np.errstate(all="ignore"):
+        return lu.solve(loads.fhat[free] - K[free][:, loads.fixed] @ loads.ubar)
 
 
 def tangent_rate(quad: Quadrature, K, loads: AffineLoads, free) -> np.ndarray | None:
-    """``du/dlambda`` (n_dofs,) of the linear problem with stiffness K: the free dofs solve
-    ``K_ff b = fhat_f - K_fd ubar``, the prescribed ones move with ``ubar``. None if K_ff is
-    singular."""
+    """``du/dlambda`` (n_dofs,) of the linear problem with stiffness K (the prescribed dofs
+    move with ``ubar``). None if K_ff is singular."""
     lu = _factor(K, free)
     if lu is None:
         return None
-    fixed = loads.fixed
     b = np.zeros(quad.n_dofs)
-    b[fixed] = loads.ubar
-    with np.errstate(all="ignore"):
-        b[free] = lu.solve(loads.fhat[free] - K[free][:, fixed] @ loads.ubar)
+    b[loads.fixed] = loads.ubar
+    b[free] = _load_rate(lu, K, loads, free)
     return b if np.all(np.isfinite(b)) else None
 
 
@@ -215,8 +210,6 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
         ``load_factor`` is the load factor reached (``loads.lam0 + dlambda``). Never raises
         on non-convergence; the material keeps its last trial (commit or revert it).
     """
-    from macro.solver import State, StepResult  # (macro.solver imports this module)
-
     fixed = loads.fixed
     free = np.setdiff1d(np.arange(mesh.n_dofs), fixed)
     v_f, v_d = control.v[free], control.v[fixed]
@@ -236,7 +229,7 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
             return None
         with np.errstate(all="ignore"):
             a = lu.solve(-R_f)
-            b = lu.solve(loads.fhat[free] - K[free][:, fixed] @ loads.ubar)
+        b = _load_rate(lu, K, loads, free)
         den = float(v_f @ b + v_d @ loads.ubar)
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))) or den == 0:
             return None

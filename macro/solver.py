@@ -166,13 +166,22 @@ def initial_state(mesh, material: MaterialPoint, quad: Quadrature | None = None)
     return State(np.zeros(mesh.n_dofs), zero, np.asarray(stress), np.asarray(tangent))
 
 
-def _solve(K, free, rhs):
-    """Solve ``K_ff x = rhs``; None if singular or non-finite."""
+def _factor(K, free):
+    """LU of ``K_ff``; None if singular."""
     try:
         with np.errstate(all="ignore"):
-            x = spla.splu(K[free][:, free].tocsc()).solve(rhs)
+            return spla.splu(K[free][:, free].tocsc())
     except RuntimeError:  # "Factor is exactly singular"
         return None
+
+
+def _solve(K, free, rhs):
+    """Solve ``K_ff x = rhs``; None if singular or non-finite."""
+    lu = _factor(K, free)
+    if lu is None:
+        return None
+    with np.errstate(all="ignore"):
+        x = lu.solve(rhs)
     return x if np.all(np.isfinite(x)) else None
 
 
@@ -374,17 +383,6 @@ def solve_path(
     load_at = loading.scaled if isinstance(loading, Loads) else loading
     state = initial_state(mesh, material, quad) if state is None else state
     lam, results, substeps, bisections = float(start), [], [], 0
-
-    def committed(res, lam_new):
-        nonlocal state
-        material.commit()
-        res = replace(res, load_factor=lam_new)
-        state = res.state
-        substeps.append(res)
-        if callback is not None:
-            callback(lam_new, res)
-        return res
-
     for i, target in enumerate(map(float, factors)):
         span = target - lam
         floor = abs(span) / 1024 if min_step is None else float(min_step)
@@ -396,8 +394,13 @@ def solve_path(
             dlam = remaining if last else float(np.copysign(size, remaining))
             res = solve_step(mesh, material, state, load_at(lam + dlam), quad=quad, **newton)
             if res.converged:
-                res = committed(res, target if last else lam + dlam)
-                lam = res.load_factor
+                material.commit()
+                lam = target if last else lam + dlam
+                res = replace(res, load_factor=lam)
+                state = res.state
+                substeps.append(res)
+                if callback is not None:
+                    callback(lam, res)
                 if last:
                     results.append(res)
                     break

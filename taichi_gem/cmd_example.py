@@ -28,7 +28,9 @@ import tomllib
 from pathlib import Path
 
 EXAMPLES = ("biaxial", "bending")
-REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64}  # a few minutes for three pressures
+# a few minutes for three pressures; with few Gauss points a stalled cell is cheaper to
+# bisect with the whole mesh than to sub-step in every trial (docs/cell_solver.md)
+REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64, "cell_substeps": 1}
 REDUCED_BENDING = {"nx": 4, "ny": 1}  # the load steps stay: the curve needs them
 
 
@@ -75,9 +77,7 @@ def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
     if size is None and not full:
         size = (REDUCED["nx"], REDUCED["ny"], REDUCED["steps"])
     if not full:
-        # few Gauss points: a stalled cell is cheaper to bisect with the whole mesh than to
-        # sub-step in every trial (docs/examples.md, the full run's cell_substeps)
-        data["solver"]["cell_substeps"] = 1
+        data["solver"]["cell_substeps"] = REDUCED["cell_substeps"]
     if size is not None:
         n_full = data["path"]["steps"]
         data["mesh"]["nx"], data["mesh"]["ny"], data["path"]["steps"] = (int(v) for v in size)
