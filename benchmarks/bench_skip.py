@@ -12,6 +12,9 @@ of 1e-4 from the equilibrated state, best of --repeat runs:
 * tangent only when asked: the three condensation solves of the consistent tangent,
   against the equilibrium solve of the same step (what the FE2 driver saves when a macro
   iteration needs no new tangent);
+* compact sub-step solves: the one loaded cell of the masking case, set to four
+  sub-steps, solved in a compact batch of its own (``settings.compact_fraction``) against
+  inside the big batch (compact_fraction = 0): the same bits, time ratio;
 * the elastic shortcut: a bonded hexagonal cell (no contact changes status) takes its step
   in one Newton iteration by construction of the iteration (it is linear), which is what
   the issue asks a shortcut to do; the number is printed.
@@ -98,6 +101,24 @@ def main(argv=None):
     t_tan = min(t_tan, *[solve_and_tangent() for _ in range(args.repeat - 1)])
     rows.append(("tangent", f"{C} cells, solve only", t_off, f"tangent {t_tan:.3f} s",
                  t_tan / t_off, "3 condensation solves"))
+
+    from dataclasses import replace
+
+    def substepped(frac):
+        def go():
+            b_off.settings = replace(st, compact_fraction=frac)
+            b_off.cell_path[0] = [0.25, 0.5, 0.75, 1.0]
+            rep = b_off.solve(one)
+            S = b_off.stress().copy()
+            b_off.revert()
+            b_off.settings = st
+            return rep, S
+        return go
+    t_cmp, (r_cmp, S_cmp) = _time(substepped(0.25), args.repeat)
+    t_big, (r_big, S_big) = _time(substepped(0.0), args.repeat)
+    assert r_cmp.substeps[0] == 4 and np.array_equal(S_cmp, S_big)
+    rows.append(("compact", f"{C} cells, 1 in 4 sub-steps", t_cmp, f"in the big batch {t_big:.3f} s",
+                 t_big / t_cmp, "same bits"))
 
     hb = CellBatch([hexagonal_packing(10, 10, 0.5)] * C,
                    ContactParams(kn=50.0, kt=35.0, phi_deg=25.0, cn=1.0, ct=1.0), st)

@@ -136,8 +136,9 @@ class CellBatch:
         self._old = None
         self._pre_restart: dict[int, dict] = {}  # cell -> its committed state before restarts
         self._pending_cracks: dict[int, list] = {}  # cell -> cracks of its restarts
-        # sub-steps a cell needed in this step (solver.solve_step), until commit / revert
-        self.cell_substeps = np.ones(self.C, dtype=np.int64)
+        # cell -> the breakpoints (fractions of the step) of the sub-steps it took in this
+        # step (solver.solve_step), until commit / revert
+        self.cell_path: dict[int, list[float]] = {}
         from taichi_gem import solver
 
         all_cells = np.ones(self.C, dtype=bool)
@@ -319,8 +320,12 @@ class CellBatch:
             del self._pre_restart[c]
             self.cracks.extend(self._pending_cracks.pop(c, []))
         self._fold_trial(mask, record=True)
-        self.cell_substeps[mask] = 1
+        self._forget_paths(mask)
         self.step_index += 1
+
+    def _forget_paths(self, mask) -> None:
+        for c in [c for c in self.cell_path if mask[c]]:
+            del self.cell_path[c]
 
     def _fold_trial(self, mask, record: bool) -> list:
         """Fold the trial of the masked cells into their committed state (the kernel part of
@@ -410,7 +415,7 @@ class CellBatch:
 
         mask = self.mask(cells).astype(bool)
         self._restore_cells(mask)
-        self.cell_substeps[mask] = 1
+        self._forget_paths(mask)
         self.set_active(mask)
         kst.zero_trial(self.d_cell, self.active, self.du)
         self.dE_np[mask] = 0.0
@@ -481,7 +486,7 @@ class CellBatch:
         self.step_index = int(state["step_index"])
         self._pre_restart.clear()
         self._pending_cracks.clear()
-        self.cell_substeps[:] = 1
+        self.cell_path.clear()
         self.rebuilds = int(state["rebuilds"])
         cr = np.asarray(state["cracks"])
         self.cracks = [cr] if len(cr) else []

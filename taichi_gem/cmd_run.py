@@ -97,7 +97,8 @@ def build_problem(scene) -> Problem:
                            cn=cs.cn_MPa, ct=cs.ct_MPa)
     settings = SolverSettings(tol_eq=cs.tol_eq, max_newton=cs.max_newton, pcg_rtol=cs.pcg_rtol,
                               tangent_rtol=cs.tangent_rtol,
-                              max_substeps=scene.solver.cell_substeps)
+                              max_substeps=scene.solver.cell_substeps,
+                              max_restarts=scene.solver.cell_restarts)
     material = make_cells(_packing(cs), mesh.n_gp, params, settings, bonds=cs.bonds,
                           bond_spread=cs.bond_spread, seed=cs.seed,
                           rescue_restarts=scene.solver.rescue_restarts,

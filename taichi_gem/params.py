@@ -133,13 +133,18 @@ class SolverSettings:
         the same stalls, they doubled the run time (biaxial test 116 -> 276 s, bending
         66 -> 171 s). Turn on (e.g. 10) for single-cell paths through a collapse.
     max_substeps : int
-        Largest number of sub-steps into which a cell that fails at its whole step strain
-        cuts it (``solver.solve_step``): the failed cells, and only they, are solved
-        again from their committed state along dE/2, dE/2 (then 4, 8, ... up to this
-        number) with an equilibrium (and, for the contact history, a commit) after each
-        sub-step. 1 switches it off. A cell that has needed k sub-steps keeps them for
-        every re-solve until the next commit or revert (the step map stays one function
-        of dE through the macro Newton iteration).
+        A cell that fails at its whole step strain is solved again from its committed
+        state in sub-steps of its own (``solver.solve_step``): half the step first, a
+        failed sub-step cut in half down to ``1 / max_substeps`` of the step, with an
+        equilibrium (and, for the contact history, a commit) after each sub-step. 1
+        switches it off. The breakpoints a cell went through are kept for every re-solve
+        until the next commit or revert (the step map stays one function of dE through
+        the macro Newton iteration).
+    compact_fraction : float
+        Sub-step solves of cells that hold at most this fraction of the batch's disks run
+        in a compact batch of only those cells (``taichi_gem.compact``; the same bits, as a
+        cell's arithmetic does not depend on its batch), so that 3 cells out of 512 do not
+        pay 512 cells' kernel loops per Krylov iteration. 0 switches it off.
     """
 
     tol_eq: float = 1e-8
@@ -160,6 +165,7 @@ class SolverSettings:
     relax_steps: int = 500
     max_restarts: int = 0
     max_substeps: int = 1
+    compact_fraction: float = 0.25
 
     def __post_init__(self):
         for name in ("tol_eq", "tol_stall", "pcg_rtol", "tangent_rtol", "skin", "max_step_fraction", "reg",
@@ -175,3 +181,6 @@ class SolverSettings:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"solver setting {name} must be a positive integer, got {v!r}")
+        f = self.compact_fraction
+        if not (isinstance(f, (int, float)) and 0 <= f <= 1):
+            raise ValueError(f"solver setting compact_fraction must lie in [0, 1], got {f!r}")

@@ -131,6 +131,7 @@ class SolverSpec:
     rescue_restarts: int = 10
     rescue_substeps: int = 8
     cell_substeps: int = 1
+    cell_restarts: int = 0
     backtracks: int = 0
     path_following: int = 0
 
@@ -446,6 +447,7 @@ def _solver(source, data) -> SolverSpec:
         rescue_restarts=t.get("rescue_restarts", "int", 10, "restarts", *_within(0, 100)),
         rescue_substeps=t.get("rescue_substeps", "int", 8, "sub-steps", *_within(1, 64)),
         cell_substeps=t.get("cell_substeps", "int", 1, "sub-steps", *_within(1, 64)),
+        cell_restarts=t.get("cell_restarts", "int", 0, "restarts", *_within(0, 100)),
         backtracks=t.get("backtracks", "int", 0, "halvings", *_within(0, 10)),
         path_following=t.get("path_following", "int", 0, "controlled sub-steps",
                              *_within(0, 10000)),

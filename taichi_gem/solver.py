@@ -135,6 +135,7 @@ def rebuild_neighbours(batch, mask) -> None:
     b.nbx.from_numpy(nbx)
     b.nby.from_numpy(nby)
     b.b0.from_numpy(b0)
+    grown = False
     while True:
         old = _snapshot_entries(b)
         b.bin_cnt.fill(0)
@@ -148,6 +149,7 @@ def rebuild_neighbours(batch, mask) -> None:
         err = b.err.to_numpy()
         if np.any(err[mask] & kn_.ERR_OVERFLOW):
             _grow_entries(b, old, int(np.ceil(b.M * 1.5)))
+            grown = True
             b.err.from_numpy(err & ~kn_.ERR_OVERFLOW)
             continue
         break
@@ -159,6 +161,8 @@ def rebuild_neighbours(batch, mask) -> None:
     b.s_build.from_numpy(s_build)
     b.H_build_np[mask] = Hp[mask]
     b.rebuilds += 1
+    if grown and not mask.all():  # the others' trial forces went with the old arrays
+        update_contacts(b, ~mask)
 
 
 def _snapshot_entries(b):
@@ -181,9 +185,13 @@ def _snapshot_entries(b):
 
 
 def _grow_entries(b, old, M_new):
-    """Reallocate the entry arrays with M_new slots per disk, keeping committed history."""
+    """Reallocate the entry arrays with M_new slots per disk, keeping the lists of ``old``
+    (a :func:`_snapshot_entries`), their mates and committed history. The trial contact
+    arrays are cleared: the caller recomputes them (``update_contacts``) for every cell
+    that keeps its trial state."""
     M_old = b.M
     host = [a.to_numpy() for a in old]
+    mates = b.e_mate.to_numpy()  # of the lists in ``old``: find_mates has not run since
     b._alloc_entries(M_new)
 
     def widen(a, fill=0):
@@ -195,11 +203,10 @@ def _grow_entries(b, old, M_new):
     b.e_cnt.from_numpy(host[0])
     for arr, h in zip((b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf, b.ctf, b.dref), host[1:]):
         arr.from_numpy(widen(h))
+    # a mate entry q n + j keeps its index: the planes of n entries keep their places
+    b.e_mate.from_numpy(widen(mates, -1))
     b._old = None
     _snapshot_entries(b)
-    for dst, src in zip(b._old, (b.e_cnt, b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf,
-                                 b.ctf, b.dref)):
-        dst.copy_from(src)
 
 
 def lists_stale(batch, mask) -> np.ndarray:
@@ -456,13 +463,14 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     solve finds (a near-jammed cell, a cell losing its last bonds) is followed this way in
     a few stages; revert still returns to the state committed before the step.
 
-    A cell that fails is then solved again from its committed state in k = 2, 4, ...
-    ``settings.max_substeps`` sub-steps (:func:`_substep_cells`), the others untouched:
-    the local path through a collapse or a bond cascade is followed in smaller strain
-    increments, with one return mapping of the contact law per sub-step. Its level k is
-    kept in ``batch.cell_substeps`` for every re-solve until the next commit or revert.
-    ``StepReport.substeps`` gives each cell's k (1: the whole step at once). With
-    sub-steps on, the restarts run only at the finest level (k = ``max_substeps``): a
+    A cell that fails is then solved again from its committed state along its step strain
+    in sub-steps of its own, the others untouched (:func:`_substep_cells`: halves first, a
+    failed sub-step halved down to ``1 / settings.max_substeps`` of the step): the local
+    path through a collapse or a bond cascade is followed in smaller strain increments,
+    with one return mapping of the contact law per sub-step. The path it took is kept
+    (``batch.cell_path``) for every re-solve until the next commit or revert.
+    ``StepReport.substeps`` gives each cell's number of sub-steps (1: the whole step at
+    once). With sub-steps on, the restarts run only in sub-steps at the floor size: a
     restart keeps the breaks of an overshooting trial, sub-steps follow the path. A cell
     at zero step strain has nothing to cut: it gets its restarts at once.
     """
@@ -470,37 +478,40 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     m = b.mask(mask).astype(bool)
     dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2))
     still = np.all(dE == 0, axis=(1, 2))  # nothing to cut: restarts at once
-    level = np.where(m & ~still, b.cell_substeps, 1)
-    whole = m & (level <= 1)
+    kept = np.array([c in b.cell_path for c in range(b.C)], dtype=bool) & m & ~still
+    whole = m & ~kept
     rep = _empty_report(b.C)
-    levels = _levels(b.settings.max_substeps)
-    last = levels[-1] if levels else 1  # the restarts, if any, come at the finest level
+    cut = b.settings.max_substeps > 1
     if whole.any():
-        _merge(rep, _solve_whole(b, dE, whole, still | (last == 1)), whole)
-    kept = {int(k) for k in np.unique(level[m & (level > 1)])}
-    for k in sorted(set(levels) | kept):
-        todo = m & (((level <= 1) & ~rep.converged) | (level == k)) & ~still
-        todo &= (rep.error & kn_.ERR_NONFINITE) == 0
-        if not todo.any():
-            continue
-        _merge(rep, _substep_cells(b, dE, todo, k, k >= last), todo)
-        b.cell_substeps[todo] = k
-        level[todo] = k
-        rep.substeps[todo] = k
-        # a cell that fails at k tries 2k (it is marked as not yet at its level)
-        level[todo & ~rep.converged] = 1
+        _merge(rep, _solve_whole(b, dE, whole, still | (not cut)), whole)
+    todo = (kept | (whole & ~rep.converged & cut)) & ~still
+    todo &= (rep.error & kn_.ERR_NONFINITE) == 0
+    if todo.any():
+        part = _substep_cells(b, dE, todo)
+        _merge(rep, part, todo)
+        rep.substeps[todo] = part.substeps[todo]
     return rep
 
 
-def _levels(max_substeps: int) -> list[int]:
-    """Sub-step counts 2, 4, ... up to ``max_substeps`` (which ends the list)."""
-    out, k = [], 2
-    while k < max_substeps:
-        out.append(k)
-        k *= 2
-    if max_substeps > 1:
-        out.append(int(max_substeps))
-    return out
+def segment_strain(dE, t0, t1) -> np.ndarray:
+    """Step strain ((..., 2, 2), symmetric) of the part t0 -> t1 of a step dE (t0, t1
+    scalars or (...,) fractions of the step).
+
+    It takes the cell matrix from ``(I + t0 dE) H0`` to ``(I + t1 dE) H0``:
+    ``d = (t1 - t0) dE (I + t0 dE)^-1``, symmetric as dE and its own polynomials commute;
+    so the parts of a step compose to ``(I + dE) H0`` exactly (to roundoff).
+    """
+    dE = np.asarray(dE, dtype=np.float64)
+    t0 = np.asarray(t0, dtype=np.float64)[..., None, None]
+    t1 = np.asarray(t1, dtype=np.float64)[..., None, None]
+    eye = np.broadcast_to(np.eye(2), dE.shape)
+    d = ((t1 - t0) * dE) @ np.linalg.inv(eye + t0 * dE)
+    return 0.5 * (d + np.swapaxes(d, -1, -2))
+
+
+def substep_strains(dE, k: int) -> list[np.ndarray]:
+    """The k equal sub-step strains of a step dE (:func:`segment_strain` of j-1/k -> j/k)."""
+    return [segment_strain(dE, (j - 1) / k, j / k) for j in range(1, k + 1)]
 
 
 def _empty_report(C: int) -> StepReport:
@@ -559,49 +570,102 @@ def _restart_stalled(batch, m, rep: StepReport, restarts=True) -> StepReport:
     return rep
 
 
-def substep_strains(dE, k: int) -> list[np.ndarray]:
-    """The k sub-step strains d_1 .. d_k ((..., 2, 2), symmetric) of a step dE.
+def _substep_cells(batch, dE, m) -> StepReport:
+    """The masked cells from their committed state along their step strain in sub-steps.
 
-    Sub-step j takes the cell matrix from ``(I + (j-1) x) H0`` to ``(I + j x) H0``,
-    ``x = dE / k``: ``d_j = x (I + (j-1) x)^-1`` (symmetric, as x and its own polynomials
-    commute), so that after the k sub-steps the cell matrix is exactly ``(I + dE) H0``.
-    """
-    x = np.asarray(dE, dtype=np.float64) / k
-    eye = np.broadcast_to(np.eye(2), x.shape)
-    out = []
-    for j in range(1, k + 1):
-        d = x @ np.linalg.inv(eye + (j - 1) * x)
-        out.append(0.5 * (d + np.swapaxes(d, -1, -2)))
-    return out
-
-
-def _substep_cells(batch, dE, m, k: int, restarts: bool) -> StepReport:
-    """The masked cells from their committed state along their step strain in k sub-steps.
-
-    Every sub-step is equilibrated (with restarts if ``restarts``: at the finest level
-    only, as a restart keeps the extra breaks of an overshooting trial; docs/cell_solver.md);
-    between sub-steps the converged trial becomes the reference of the rest of the step
+    Each cell goes its own way along the step, as fractions t of it: a kept path
+    (``batch.cell_path``, from an earlier solve of this step) gives its breakpoints;
+    otherwise it starts with half the step, and a sub-step size is doubled after two
+    successes in a row. A sub-step that fails is cut in half and tried again from the
+    same reference (the failed trial is thrown away), down to the floor of
+    ``1 / settings.max_substeps`` of the step; only sub-steps at the floor may restart
+    (``settings.max_restarts``: a restart keeps the extra breaks of an overshooting
+    trial; docs/cell_solver.md), and a cell that fails there is reported failed. Between
+    sub-steps the converged trial becomes the reference of the rest of the step
     (``CellBatch.restart_from_trial``: one return mapping of friction and bonds per
-    sub-step, as with k load steps). A cell that fails a sub-step stops there and is
-    reported failed. The trial state is the last sub-step's: stress and tangent (w.r.t. a
-    further strain of the current cell matrix, the same to first order in dE) are those
-    of the end of the step.
+    sub-step, as with committed steps). The trial state is the last sub-step's: stress
+    and tangent (w.r.t. a further strain of the current cell matrix, the same to first
+    order in dE) are those of the end of the step. ``substeps`` counts each cell's
+    sub-steps on the path it kept.
     """
     b = batch
     b._restore_cells(m)
     b.set_active(m)
-    kst.zero_trial(b.d_cell, b.active, b.du)  # the whole step's du is no guess for dE/k
-    rep = _empty_report(b.C)
+    kst.zero_trial(b.d_cell, b.active, b.du)  # the whole step's du is no guess for a part
+    if _worth_compacting(b, m):
+        return _in_compact_batch(b, dE, m)
+    C, st = b.C, b.settings
+    floor = 1.0 / st.max_substeps
+    rep = _empty_report(C)
+    cells = [int(c) for c in np.flatnonzero(m)]
+    plan = {c: list(b.cell_path.get(c, ())) for c in cells}  # breakpoints still to reach
+    path = {c: [] for c in cells}
+    t = np.zeros(C)
+    h = np.full(C, 0.5)  # next sub-step size where no plan is left
+    wins = np.zeros(C, dtype=np.int64)  # successes in a row at this size
     go = m.copy()
-    for j, d in enumerate(substep_strains(dE, k)):
-        if j > 0:
-            b.restart_from_trial(go)
-        _begin(b, d, go)
-        part = _restart_stalled(b, go, equilibrate(b, go), restarts)
+    while go.any():
+        target = t.copy()
+        for c in np.flatnonzero(go):
+            target[c] = plan[c][0] if plan[c] else min(t[c] + h[c], 1.0)
+        size = target - t
+        at_floor = go & (size < 2.0 * floor * (1.0 - 1e-9))  # cannot be halved again
+        _begin(b, segment_strain(dE, t, target), go)
+        part = _restart_stalled(b, go, equilibrate(b, go), at_floor)
         _merge(rep, part, go)
-        go &= part.converged
-        if not go.any():
-            break
+        won, lost = go & part.converged, go & ~part.converged
+        for c in np.flatnonzero(won):
+            if plan[c]:
+                plan[c].pop(0)
+            path[c].append(float(target[c]))
+            wins[c] += 1
+            if wins[c] >= 2:
+                h[c], wins[c] = 2.0 * size[c], 0
+            else:
+                h[c] = size[c]
+        t[won] = target[won]
+        done = won & (t >= 1.0)
+        on = won & ~done
+        if on.any():
+            b.restart_from_trial(on)
+        out = lost & (at_floor | ((part.error & kn_.ERR_NONFINITE) != 0))
+        again = lost & ~out
+        for c in np.flatnonzero(again):
+            half = 0.5 * size[c]
+            if plan[c]:
+                plan[c].insert(0, t[c] + half)
+            h[c], wins[c] = half, 0
+        if again.any():
+            b.set_active(again)
+            kst.zero_trial(b.d_cell, b.active, b.du)
+        go = on | again
+    for c in cells:  # a failed cell keeps the part it got through: no whole-step retry
+        b.cell_path[c] = path[c]
+        rep.substeps[c] = max(len(path[c]), 1)
+    return rep
+
+
+def _worth_compacting(batch, m) -> bool:
+    """Whether the masked cells hold at most ``settings.compact_fraction`` of the batch's
+    disks (then their sub-step solves run in a compact batch of their own)."""
+    frac = batch.settings.compact_fraction
+    return frac > 0 and batch.C > 1 and int(batch.nd_np[m].sum()) <= frac * batch.n
+
+
+def _in_compact_batch(batch, dE, m) -> StepReport:
+    """:func:`_substep_cells` of the masked cells, run in a batch of only them
+    (:mod:`taichi_gem.compact`: the same bits, without the other cells' loops and launches);
+    the report is mapped back to the big batch's cells."""
+    from taichi_gem import compact
+
+    cells = np.flatnonzero(m)
+    sub = compact.extract(batch, cells)
+    part = _substep_cells(sub, np.asarray(dE)[cells], np.ones(sub.C, dtype=bool))
+    compact.write_back(batch, sub, cells)
+    rep = _empty_report(batch.C)
+    for name in ("converged", "residual", "error", "substeps") + _COUNTS:
+        getattr(rep, name)[cells] = getattr(part, name)
+    rep.rebuilds = part.rebuilds
     return rep
 
 

@@ -96,6 +96,7 @@ BAD = [
     ("[solver]", "[solver]\nmax_bisections = -1", r"max_bisections = -1 halvings"),
     ("[solver]", "[solver]\nrescue_restarts = -2", r"rescue_restarts = -2 restarts: must lie"),
     ("[solver]", "[solver]\ncell_substeps = 0", r"cell_substeps = 0 sub-steps: must lie in \[1, 64\]"),
+    ("[solver]", "[solver]\ncell_restarts = -1", r"cell_restarts = -1 restarts: must lie in"),
     ("[solver]", "[solver]\nrescue_substeps = 65", r"rescue_substeps = 65 sub-steps: must lie"),
     ("[solver]", "[solver]\nbacktracks = 11", r"backtracks = 11 halvings: must lie in \[0, 10\]"),
     ("[solver]", "[solver]\npath_following = -1",
@@ -241,9 +242,11 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     assert mat.batch.settings.tangent_rtol == 1e-5
     assert mat.batch.settings.max_restarts == 0, "restarts stay off until the rescue"
     assert mat.rescue_substeps == 8 and mat.batch.settings.max_substeps == 1, "only in the rescue"
-    text = TINY.replace("[solver]", "[solver]\ncell_substeps = 4\nrescue_substeps = 16")
+    text = TINY.replace("[solver]", "[solver]\ncell_substeps = 4\nrescue_substeps = 16\n"
+                        "cell_restarts = 5")
     mat = build_problem(load_scene(scene_file(tmp_path, text, "sub.toml"))).material
     assert mat.batch.settings.max_substeps == 4 and mat.rescue_substeps == 16
+    assert mat.batch.settings.max_restarts == 5
     assert mat.escalate() and mat.batch.settings.max_substeps == 16
     mat.relax()
     assert mat.batch.settings.max_substeps == 4

@@ -115,9 +115,10 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
 
 
 def test_substep_strains_compose_to_the_step_exactly():
-    """The k sub-step strains of solver.substep_strains are symmetric and their cell
-    matrices compose to (I + dE) H0 to roundoff, for a step of 1 % mixed strain."""
-    from taichi_gem.solver import substep_strains
+    """The k sub-step strains of solver.substep_strains, and the uneven parts of a step
+    (solver.segment_strain), are symmetric and their cell matrices compose to (I + dE) H0
+    to roundoff, for a step of 1 % mixed strain."""
+    from taichi_gem.solver import segment_strain, substep_strains
 
     dE = 1e-2 * MIXED
     for k in (2, 3, 8):
@@ -128,10 +129,18 @@ def test_substep_strains_compose_to_the_step_exactly():
         assert np.max(np.abs(prod - np.eye(2) - dE)) <= 4e-16, (k, prod - np.eye(2) - dE)
     batched = substep_strains(np.stack([dE, -dE]), 4)
     assert np.allclose(batched[2][1], substep_strains(-dE, 4)[2], rtol=0, atol=1e-18)
+    # the uneven parts of an adaptive path compose as exactly
+    ts = [0.0, 0.25, 0.375, 0.5, 0.75, 1.0]
+    prod = np.eye(2)
+    for t0, t1 in zip(ts[:-1], ts[1:]):
+        d = segment_strain(dE, t0, t1)
+        assert np.array_equal(d, d.T)
+        prod = (np.eye(2) + d) @ prod
+    assert np.max(np.abs(prod - np.eye(2) - dE)) <= 4e-16, prod - np.eye(2) - dE
 
 
 def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
-    """A cell set to 2 sub-steps (batch.cell_substeps, as solve_step sets it after a whole-
+    """A cell set to 2 sub-steps (batch.cell_path, as solve_step keeps it after a whole-
     step failure) gives the stress of two committed solves along the sub-step strains (to
     1e-13: summation order) and commits to the same positions and cell matrix; revert restores the committed state bitwise;
     the cell beside another (whole-step) cell gives the same bits; the other cell is not
@@ -152,7 +161,7 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     assert b.solve(np.zeros((2, 2))).all_converged
     b.commit()
     before = b.state_dict()
-    b.cell_substeps[0] = 2
+    b.cell_path[0] = [0.5, 1.0]
     rep = b.solve(np.stack([dE, dE]))
     assert rep.all_converged and list(rep.substeps) == [2, 1], rep.substeps
     scale = np.abs(ref.stress()[0]).max()
@@ -161,23 +170,23 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     assert np.max(np.abs(b.stress()[0] - b.stress()[1])) > 1e-6 * scale, "sub-steps changed nothing"
     sub, whole = b.stress()[0].copy(), b.stress()[1].copy()
     b.revert()
-    assert b.cell_substeps[0] == 1, "revert must end the sub-stepping"
+    assert 0 not in b.cell_path, "revert must end the sub-stepping"
     after = b.state_dict()
     for k, v in before.items():
         assert np.array_equal(np.asarray(v), np.asarray(after[k])), f"revert changed {k}"
     alone = _batch([pk])
     assert alone.solve(np.zeros((2, 2))).all_converged
     alone.commit()
-    alone.cell_substeps[0] = 2
+    alone.cell_path[0] = [0.5, 1.0]
     assert alone.solve(dE).all_converged
     assert np.array_equal(alone.stress()[0], sub), "a sub-stepped cell depends on its batch"
-    b.cell_substeps[0] = 2
+    b.cell_path[0] = [0.5, 1.0]
     assert b.solve(np.stack([dE, dE])).all_converged
     assert np.array_equal(b.stress()[0], sub) and np.array_equal(b.stress()[1], whole)
     # a zero step has nothing to cut: the cell is solved whole even at level 2
     rep = b.solve(np.stack([np.zeros((2, 2)), dE]))
     assert rep.all_converged and list(rep.substeps) == [1, 1], rep.substeps
-    assert b.cell_substeps[0] == 2 and b.solve(np.stack([dE, dE])).all_converged
+    assert b.cell_path[0] == [0.5, 1.0] and b.solve(np.stack([dE, dE])).all_converged
     assert np.array_equal(b.stress()[0], sub)
     b.commit()
     n = pk.n
@@ -191,21 +200,12 @@ def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
     one Newton solve from the committed state does not follow (it stalls). With 10
     equilibrium restarts the whole step converges but keeps the breaks of its
     overshooting trials (91 bonds, measured); with max_substeps = 4 as well, the restarts
-    wait for the finest level: the whole step fails, and the cell, re-solved alone in 2
-    (fails) then 4 sub-steps, ends in equilibrium with no restart and a third of the
-    breaks (37, the count that 8 to 64 sub-steps also give: 31-36; docs/cell_solver.md)."""
-    from pathlib import Path
-
-    pk = read_packing(Path(__file__).parents[1] / "taichi_gem" / "data" / "bend200.csv")
-    params = ContactParams(kn=100.0, kt=70.0, phi_deg=25.0, cn=0.1, ct=0.1)
+    wait for the floor: the whole step fails, the first half converges, the second half
+    fails and is halved (path 0.5, 0.75, 1), and the cell ends in equilibrium with no
+    restart and about a third of the breaks (38; uniform 4 to 64 sub-steps give 31-37,
+    docs/cell_solver.md). The bending cell comes from the shared helper below."""
     dE = 1e-3 * np.array([[1.0, 0.3], [0.3, -0.2]])
-    b = _batch([pk], params, bonds=True)
-    assert b.solve(np.zeros((2, 2))).all_converged
-    b.commit()
-    f = np.random.default_rng(1).uniform(0.5, 1.5, b.n * b.M)
-    b.bond_initial_contacts(factors=f, zero_at_bonding=True)
-    assert b.solve(np.zeros((2, 2))).all_converged
-    b.commit()
+    b = _bend200_batch(1, SolverSettings(tol_eq=1e-8))
     committed = b.state_dict()
     out = {}
     for substeps in (1, 4):
@@ -216,9 +216,139 @@ def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
         out[substeps] = (rep, int(b.contact_counts()[0, 2]))
     (rep1, restarted), (rep4, stepped) = out[1], out[4]
     assert rep1.restarts[0] >= 1 and rep1.substeps[0] == 1, rep1
-    assert rep4.substeps[0] == 4 and rep4.restarts[0] == 0, rep4
+    assert rep4.substeps[0] == 3 and rep4.restarts[0] == 0, rep4
+    assert b.cell_path[0] == [0.5, 0.75, 1.0], b.cell_path
     assert rep4.residual[0] <= 1e-8
     assert 0 < stepped and 2 * stepped < restarted, (stepped, restarted)
+
+
+def _bend200_batch(copies, settings):
+    """``copies`` bend200 cells, bonded stress free (strengths 0.1 MPa x U[0.5, 1.5])."""
+    from pathlib import Path
+
+    pk = read_packing(Path(__file__).parents[1] / "taichi_gem" / "data" / "bend200.csv")
+    params = ContactParams(kn=100.0, kt=70.0, phi_deg=25.0, cn=0.1, ct=0.1)
+    b = _batch([pk] * copies, params, settings, bonds=True)
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    f = np.random.default_rng(1).uniform(0.5, 1.5, b.n * b.M)
+    b.bond_initial_contacts(factors=f, zero_at_bonding=True)
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    return b
+
+
+def test_substeps_in_a_compact_batch_give_the_same_bits(ti_runtime):
+    """Five bonded bend200 cells; cell 2 takes the bond-cascade step of the test above
+    (fails whole, gets through in sub-steps, with restarts allowed at the finest level), the
+    others a fifth of it (whole step). Cell 2 holds a fifth of the disks, so its sub-steps
+    run in a compact batch of its own (settings.compact_fraction = 0.25, taichi_gem.compact).
+    A small skin (0.05) makes its lists rebuild during the sub-steps (40 rebuilds). Against
+    the same sequence in the big batch (compact_fraction = 0) -- the step, a re-solve at
+    1.01 times it (a macro Newton iteration: cell 2 goes straight to its sub-steps, from the
+    state its restarts kept, lists as rebuilt), a commit -- the same reports, the same
+    stress bits, the same state kept for the restarts, the same committed state and crack
+    log, bit for bit."""
+    from dataclasses import replace
+
+    dE = 1e-3 * np.array([[1.0, 0.3], [0.3, -0.2]])
+    steps = np.stack([0.2 * dE] * 5)
+    steps[2] = dE
+    on = SolverSettings(tol_eq=1e-8, max_restarts=10, max_substeps=4, skin=0.05)
+    b = _bend200_batch(5, on)
+    committed = b.state_dict()
+    out = {}
+    for frac in (0.0, 0.25):
+        b.load_state(committed)
+        b.settings = replace(on, compact_fraction=frac)
+        rep = b.solve(steps)
+        assert rep.all_converged and list(rep.substeps) == [1, 1, 3, 1, 1], rep.substeps
+        assert rep.rebuilds > 0
+        stress = b.stress().copy()
+        kept = dict(b._pre_restart[2])  # the committed state its restarts keep, lists as rebuilt
+        again = b.solve(1.01 * steps)
+        assert again.all_converged and again.substeps[2] == 3, again.substeps
+        b.commit()
+        out[frac] = ((rep, again), stress, b.state_dict(), kept)
+    (r0, s0, c0, k0), (r1, s1, c1, k1) = out[0.0], out[0.25]
+    for k, v in k0.items():
+        assert np.array_equal(np.asarray(v), np.asarray(k1[k])), f"kept {k} differs"
+    for k in ("converged", "iterations", "krylov_iterations", "restarts", "substeps", "error"):
+        for a, b_ in zip(r0, r1):
+            assert np.array_equal(getattr(a, k), getattr(b_, k)), k
+    assert np.array_equal(s0, s1), "the compact batch changed the stress"
+    assert len(c0["cracks"]) > 0
+    for k, v in c0.items():
+        assert np.array_equal(np.asarray(v), np.asarray(c1[k])), f"committed {k} differs"
+
+
+def test_growing_the_neighbour_slots_keeps_every_cells_trial_state(ti_runtime):
+    """Two bonded cells in a trial state (under a step, with tangential forces); a rebuild
+    of cell 0 alone overflows its slots (forced by the overflow bit) and grows them: cell
+    1, outside the rebuild, keeps its trial contacts, mates and residual (before, the
+    reallocation cleared them and a commit would have folded zero forces and no bonds in),
+    and both cells commit to the same state as without the growth."""
+    from taichi_gem import kernels_neighbors as kn_
+    from taichi_gem import solver
+
+    pk = jammed_hex(6, 6, seed=5)
+    b, ref = (_batch([pk, pk], ContactParams(cn=0.1, ct=0.1)) for _ in range(2))
+    dE = 1e-3 * MIXED
+    for x in (b, ref):
+        x.bond_initial_contacts()
+        assert x.solve(np.stack([dE, 2 * dE])).all_converged
+    stress, res = b.stress().copy(), b.res.to_numpy().copy()
+    err = b.err.to_numpy()
+    b.err.from_numpy(err | np.array([kn_.ERR_OVERFLOW, 0], dtype=err.dtype))
+    M0 = b.M
+    solver.rebuild_neighbours(b, np.array([True, False]))
+    solver.update_contacts(b, np.array([True, False]))
+    solver.compute_stress(b, np.ones(2, dtype=bool))
+    assert b.M > M0
+    n = pk.n
+    assert np.array_equal(b.stress()[1], stress[1])
+    assert np.array_equal(b.res.to_numpy()[n:], res[n:])
+    # cell 0's new list may hold its pairs in another order: the same sums to roundoff
+    assert np.allclose(b.stress()[0], stress[0], rtol=0, atol=1e-13)
+    for x in (b, ref):
+        x.commit()
+    cnt = ref.e_cnt.to_numpy()[n:]
+    valid = np.arange(M0)[None, :] < cnt[:, None]
+    for k in ("T0", "bond0", "e_j", "cnf"):
+        assert np.array_equal(b.entries(getattr(b, k))[n:, :M0][valid],
+                              ref.entries(getattr(ref, k))[n:][valid]), k
+    assert np.array_equal(b.positions()[n:], ref.positions()[n:])
+    broken = b.contact_counts()[:, 2]
+    assert np.array_equal(broken, ref.contact_counts()[:, 2])
+    assert np.allclose(b.stress(), ref.stress(), rtol=0, atol=1e-13)
+
+
+def test_compact_write_back_grows_the_neighbour_slots(ti_runtime):
+    """A compact batch whose neighbour lists outgrew the big batch's slots (forced here)
+    writes back into a batch with as many slots, every cell's lists and history unchanged,
+    and the written-back cells solve to the same bits as before."""
+    from taichi_gem import compact, solver
+
+    b = _batch([jammed_hex(6, 6, seed=s) for s in (1, 2, 3, 4)])
+    assert b.solve(np.zeros((2, 2))).all_converged
+    b.commit()
+    dE = -1e-3 * U22 + 1e-3 * U12
+    before = {k: b.entries(getattr(b, k)) for k in ("e_j", "T0", "bond0", "e_k")}
+    cnt = b.e_cnt.to_numpy()
+    assert b.solve(dE).all_converged
+    ref = b.stress().copy()
+    b.revert()
+    sub = compact.extract(b, [1, 3])
+    solver._grow_entries(sub, solver._snapshot_entries(sub), sub.M + 3)
+    M0 = b.M
+    compact.write_back(b, sub, [1, 3])
+    assert b.M == M0 + 3 == sub.M
+    valid = np.arange(b.M)[None, :] < cnt[:, None]
+    for k, v in before.items():
+        a = b.entries(getattr(b, k))
+        assert np.array_equal(a[:, :M0][valid[:, :M0]], v[valid[:, :M0]]), k
+    assert b.solve(dE).all_converged
+    assert np.array_equal(b.stress(), ref)
 
 
 @pytest.mark.parametrize("params", [ContactParams(kn=50.0, kt=5e-5),
