@@ -287,7 +287,7 @@ class CellMaterial:
         called by a failure at the floor: first every cell gets ``rescue_substeps``
         sub-steps (a cell that fails its step is re-solved alone along it in smaller
         steps: the path through a bond cascade, without the over-breaking of restarts),
-        then ``rescue_restarts`` equilibrium restarts as well (at the finest sub-step:
+        then ``rescue_restarts`` equilibrium restarts as well (in sub-steps at the floor size:
         a cell whose arrangement collapses, e.g. a buckling force chain at a tiny strain,
         is followed through the collapse). A stage whose grant is "none" (1 sub-step,
         0 restarts) is skipped.
