@@ -37,6 +37,18 @@ def _entries(batch, name) -> np.ndarray:
     return a.reshape((batch.M, batch.n) + a.shape[1:])
 
 
+def _renumber(key, a, src, dst, to_dst):
+    """Entry values ``a`` of array ``key`` from ``src``'s numbering into ``dst``'s:
+    partner disks j -> to_dst[j]; mate entries q n_src + j -> q n_dst + to_dst[j] (-1, no
+    mate, stays); other arrays unchanged. Slots past a disk's count may map to garbage."""
+    if key == "e_j":
+        return to_dst[a]
+    if key == "e_mate":
+        q, j = np.divmod(np.maximum(a, 0), src.n)
+        return np.where(a >= 0, q * dst.n + to_dst[j], -1)
+    return a
+
+
 def _copy_cells(src, dst, src_cells, dst_cells) -> None:
     """Copy the state of ``src_cells`` of batch ``src`` onto ``dst_cells`` of ``dst`` (the
     same packings, in order; ``dst.M >= src.M``). Entry slots past a disk's count are left
@@ -51,12 +63,8 @@ def _copy_cells(src, dst, src_cells, dst_cells) -> None:
         a[dd] = getattr(src, k).to_numpy()[ds]
         getattr(dst, k).from_numpy(a)
     for k in ENTRY_ARRAYS + ("e_j", "e_mate"):
-        a, b = _entries(src, k)[:, ds], _entries(dst, k)
-        if k == "e_j":
-            a = to_dst[a]
-        elif k == "e_mate":  # entry q n_src + j -> q n_dst + to_dst[j]; -1 (no mate) stays
-            q, j = np.divmod(np.maximum(a, 0), src.n)
-            a = np.where(a >= 0, q * dst.n + to_dst[j], -1)
+        a = _renumber(k, _entries(src, k)[:, ds], src, dst, to_dst)
+        b = _entries(dst, k)
         view = b[: src.M, dd]
         b[: src.M, dd] = np.where(valid.reshape(valid.shape + (1,) * (a.ndim - 2)), a, view)
         getattr(dst, k).from_numpy(b.reshape((-1,) + b.shape[2:]))
@@ -82,15 +90,14 @@ def _renumbered(state: dict, src, c_src: int, dst, c_dst: int) -> dict:
     M = int(state["M"])
     here = dst._cell_state(c_dst)
     valid = np.arange(M)[:, None] < state["e_cnt"][None, :]  # (M, disks of the cell)
-    shift = int(dst.d0_np[c_dst]) - int(src.d0_np[c_src])
-    new = dict(state)
-    new["e_j"] = state["e_j"] + shift
-    q, j = np.divmod(np.maximum(state["e_mate"], 0), src.n)
-    new["e_mate"] = np.where(state["e_mate"] >= 0, q * dst.n + j + shift, -1)
+    to_dst = np.full(src.n, -1, dtype=np.int64)
+    to_dst[src.cell_slice(c_src)] = np.arange(dst.cell_slice(c_dst).start,
+                                              dst.cell_slice(c_dst).stop)
     out = dict(state)
     for k in dst._RESTART_ENTRY:
-        v = valid.reshape(valid.shape + (1,) * (new[k].ndim - 2))
-        out[k] = np.where(v, new[k], here[k][:M])
+        new = _renumber(k, state[k], src, dst, to_dst)
+        v = valid.reshape(valid.shape + (1,) * (new.ndim - 2))
+        out[k] = np.where(v, new, here[k][:M])
     return out
 
 

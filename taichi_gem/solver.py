@@ -478,7 +478,7 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     m = b.mask(mask).astype(bool)
     dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2))
     still = np.all(dE == 0, axis=(1, 2))  # nothing to cut: restarts at once
-    kept = np.array([c in b.cell_path for c in range(b.C)], dtype=bool) & m & ~still
+    kept = np.isin(np.arange(b.C), list(b.cell_path)) & m & ~still
     whole = m & ~kept
     rep = _empty_report(b.C)
     cut = b.settings.max_substeps > 1
