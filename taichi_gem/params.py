@@ -125,6 +125,13 @@ class SolverSettings:
         reported stalled (0 switches the fallback off).
     relax_steps : int
         Largest number of pseudo-time steps of one relaxation.
+    floor_relax, floor_relax_steps : int
+        Relaxations, and pseudo-time steps per relaxation, a cell gets per solve in a
+        sub-step at the floor size (``1 / max_substeps`` of its step: its last chance
+        before the step fails), instead of ``max_relax`` and ``relax_steps``. The solve of a collapsing cell (a buckling chain) is a coin flip
+        between converging and stalling, decided by rounding; a few more relaxations turn
+        most flips into convergence, and a failed cell costs the whole mesh a bisection
+        (docs/cell_solver.md, "Persistence at the sub-step floor").
     max_restarts : int
         Equilibrium restarts of a cell that still stalls (``solver.solve_step``): its
         stalled trial becomes the reference of the rest of the step and it is solved
@@ -163,6 +170,8 @@ class SolverSettings:
     ptc_min: float = 1e-6
     max_relax: int = 1
     relax_steps: int = 500
+    floor_relax: int = 4
+    floor_relax_steps: int = 2000
     max_restarts: int = 0
     max_substeps: int = 1
     compact_fraction: float = 0.25
@@ -173,11 +182,11 @@ class SolverSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"solver setting {name} must be a positive number, got {v!r}")
-        for name in ("line_search", "max_relax", "max_restarts"):
+        for name in ("line_search", "max_relax", "floor_relax", "max_restarts"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"solver setting {name} must be an integer >= 0, got {v!r}")
-        for name in ("max_newton", "max_krylov", "relax_steps", "max_substeps"):
+        for name in ("max_newton", "max_krylov", "relax_steps", "floor_relax_steps", "max_substeps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"solver setting {name} must be a positive integer, got {v!r}")

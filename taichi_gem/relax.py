@@ -32,7 +32,8 @@ CHECK_EVERY = 10  # iterations between residual checks and neighbour-list checks
 
 def relax(batch, cells, target, max_steps) -> np.ndarray:
     """Relax the masked cells until their residual ratio is below ``target`` (or
-    ``max_steps`` pseudo-time steps). Returns the (C,) number of steps taken.
+    ``max_steps`` pseudo-time steps: an int, or (C,) ints per cell). Returns the (C,)
+    number of steps taken.
 
     On return the cells' contacts and residuals are current (``batch.res``,
     ``batch.resmax_np``, ...), and their operators must be prepared again.
@@ -46,6 +47,7 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
     steps = np.zeros(C, dtype=np.int64)
     if not act.any():
         return steps
+    cap = np.broadcast_to(np.asarray(max_steps, dtype=np.int64), (C,))
     v, z = b.fire_v, b.work["z"]
     dt = np.full(C, DT0)
     alpha = np.full(C, ALPHA0)
@@ -54,7 +56,10 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
     kk.lincomb(b.d_cell, b.active, solver._scal(b, 0.0), v, solver._scal(b, 0.0, "b"), v, v)
     solver.update_contacts(b, act)
     solver.prepare_operators(b, act, shift=0.0)
-    for k in range(max_steps):
+    for k in range(int(cap[act].max())):
+        act &= steps < cap
+        if not act.any():
+            break
         if k % CHECK_EVERY == 0:
             ratio, bad = solver._ratios(b, act)
             act &= ~bad & (ratio > target)

@@ -316,11 +316,13 @@ def _damp(cells, sigma) -> None:
     sigma[cells] = np.minimum(sigma[cells] * PTC_GROW, PTC_MAX)
 
 
-def equilibrate(batch, mask=None) -> StepReport:
+def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepReport:
     """Iterate the masked cells to equilibrium (40) at their current trial step strain.
 
     Starts from the current trial fluctuations du (zero after commit/revert; the last
-    trial's du is a warm start when the step is re-solved). Never raises on
+    trial's du is a warm start when the step is re-solved). ``max_relax`` and
+    ``relax_steps`` (ints or (C,) ints; default the settings') bound each cell's
+    pseudo-dynamic relaxations and their pseudo-time steps. Never raises on
     non-convergence: the report says which cells failed and why.
     """
     b = batch
@@ -341,6 +343,8 @@ def equilibrate(batch, mask=None) -> StepReport:
     escape = np.zeros(C, dtype=bool)  # accept the next step even if the merit rises
     rejected = np.zeros(C, dtype=np.int64)  # consecutive rejected steps
     relaxed = np.zeros(C, dtype=np.int64)  # pseudo-dynamic relaxations so far
+    budget = np.broadcast_to(np.asarray(st.max_relax if max_relax is None else max_relax), (C,))
+    relax_steps = st.relax_steps if relax_steps is None else relax_steps
     fire = np.zeros(C, dtype=np.int64)  # their pseudo-time steps
     history = []
     b.last_history = []  # (residual ratio, shift, active) per iteration
@@ -361,11 +365,11 @@ def equilibrate(batch, mask=None) -> StepReport:
             h = np.where(np.isnan(np.array(history)), np.inf, np.array(history))
             stalled = act & (h[-STALL_WINDOW:].min(axis=0) > 0.1 * h[:-STALL_WINDOW].min(axis=0))
             # first fallback: relax the cell by pseudo-dynamics, then Newton again
-            again = stalled & (relaxed < st.max_relax)
+            again = stalled & (relaxed < budget)
             if again.any():
                 relaxed[again] += 1
                 target = np.maximum(st.tol_eq, 1e-2 * np.where(np.isfinite(ratio), ratio, 1.0))
-                fire[again] += relax(b, again, target, st.relax_steps)[again]
+                fire[again] += relax(b, again, target, relax_steps)[again]
                 r5, b5 = _ratios(b, again)
                 ratio[again], bad[again] = r5[again], b5[again]
                 sigma[again] = st.ptc_min
@@ -611,7 +615,9 @@ def _substep_cells(batch, dE, m) -> StepReport:
         size = target - t
         at_floor = go & (size < 2.0 * floor * (1.0 - 1e-9))  # cannot be halved again
         _begin(b, segment_strain(dE, t, target), go)
-        part = _restart_stalled(b, go, equilibrate(b, go), at_floor)
+        relaxations = np.where(at_floor, max(st.floor_relax, st.max_relax), st.max_relax)
+        steps = np.where(at_floor, max(st.floor_relax_steps, st.relax_steps), st.relax_steps)
+        part = _restart_stalled(b, go, equilibrate(b, go, relaxations, steps), at_floor)
         _merge(rep, part, go)
         won, lost = go & part.converged, go & ~part.converged
         for c in np.flatnonzero(won):

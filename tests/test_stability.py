@@ -222,6 +222,56 @@ def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
     assert 0 < stepped and 2 * stepped < restarted, (stepped, restarted)
 
 
+def test_a_collapsing_cell_gets_through_at_the_substep_floor(ti_runtime, monkeypatch):
+    """gp 170 of the full biaxial run (8 x 16 Q4, 0.2 MPa, the shipped 200-disk cell) in
+    step 12 (1.1 to 1.2 % axial strain), as it stood at the start of the macro trial in
+    which it failed (tests/data/collapse_gp170.npz: its committed state and neighbour
+    lists, its step strain, and the sub-step path an earlier trial of the step kept,
+    0.5, 0.75, 0.875, 1). A force chain of the forming shear band buckles: at the floor
+    sub-step (1/8 of the step) one relaxation of 500 pseudo-time steps stalls, and the
+    whole mesh had to bisect its step; the floor's 4 relaxations of up to 2000 steps get
+    it to tol_eq. Sub-steps above the floor keep the fail-fast 1 x 500."""
+    from pathlib import Path
+
+    from taichi_gem import kernels_neighbors as kn_
+    from taichi_gem import solver
+
+    data = np.load(Path(__file__).parent / "data" / "collapse_gp170.npz")
+    state = {k[len("state_"):]: data[k] for k in data.files if k.startswith("state_")}
+    path = [float(t) for t in data["path"]]
+    E = data["E"]
+    calls = []
+    real = solver.equilibrate
+
+    def spy(batch, mask=None, max_relax=None, relax_steps=None):
+        size = np.abs(batch.dE_np[0]).max() / np.abs(E).max()  # sub-step / step
+        calls.append((size, max_relax, relax_steps))
+        return real(batch, mask, max_relax, relax_steps)
+
+    monkeypatch.setattr(solver, "equilibrate", spy)
+    out = {}
+    for floor in ((1, 500), (4, 2000)):
+        b = _batch([_rve200()], ContactParams(50.0, 35.0, 25.0),
+                   SolverSettings(max_substeps=8, floor_relax=floor[0], floor_relax_steps=floor[1]),
+                   max_neighbours=int(state["M"]))
+        b.load_state(state)
+        b.cell_path[0] = list(path)
+        calls.clear()
+        rep = b.solve(E)
+        _converged_or_flagged(b, rep, f"floor {floor}")  # finite, and flagged if failed
+        out[floor] = rep, list(calls)
+    (stalled, _), (rep, seen) = out[(1, 500)], out[(4, 2000)]
+    assert not stalled.converged[0] and stalled.error[0] & kn_.ERR_STALLED, stalled
+    assert rep.converged[0] and rep.residual[0] <= 1e-8 and rep.substeps[0] == 4, rep
+    assert rep.error[0] & (kn_.ERR_STALLED | kn_.ERR_LOOSE) == 0, rep
+    assert rep.relaxation_steps[0] > 2 * 500  # the floor's relaxations were needed
+    assert b.cell_path[0] == path
+    # the kept path skips the whole-step solve; (I + t0 dE)^-1 makes the parts uneven by 1e-3
+    assert np.allclose([c[0] for c in seen], [0.5, 0.25, 0.125, 0.125], rtol=2e-3), seen
+    assert [tuple(np.ravel(c[1])) + tuple(np.ravel(c[2])) for c in seen] == \
+        [(1, 500), (1, 500), (4, 2000), (4, 2000)], seen
+
+
 def _bend200_batch(copies, settings):
     """``copies`` bend200 cells, bonded stress free (strengths 0.1 MPa x U[0.5, 1.5])."""
     from pathlib import Path
