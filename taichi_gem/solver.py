@@ -584,7 +584,9 @@ def _substep_cells(batch, dE, m) -> StepReport:
     same reference (the failed trial is thrown away), down to the floor of
     ``1 / settings.max_substeps`` of the step; only sub-steps at the floor may restart
     (``settings.max_restarts``: a restart keeps the extra breaks of an overshooting
-    trial; docs/cell_solver.md), and a cell that fails there is reported failed. Between
+    trial; docs/cell_solver.md), they get ``settings.floor_relax`` relaxations of up to
+    ``floor_relax_steps`` pseudo-time steps (a collapse's last chance), and a cell that
+    fails there is reported failed. Between
     sub-steps the converged trial becomes the reference of the rest of the step
     (``CellBatch.restart_from_trial``: one return mapping of friction and bonds per
     sub-step, as with committed steps). The trial state is the last sub-step's: stress
