@@ -128,7 +128,8 @@ class SolverSettings:
     floor_relax, floor_relax_steps : int
         Relaxations, and pseudo-time steps per relaxation, a cell gets per solve in a
         sub-step at the floor size (``1 / max_substeps`` of its step: its last chance
-        before the step fails), instead of ``max_relax`` and ``relax_steps``. The solve of a collapsing cell (a buckling chain) is a coin flip
+        before the step fails), instead of ``max_relax`` and ``relax_steps`` (never fewer
+        than those). The solve of a collapsing cell (a buckling chain) is a coin flip
         between converging and stalling, decided by rounding; a few more relaxations turn
         most flips into convergence, and a failed cell costs the whole mesh a bisection
         (docs/cell_solver.md, "Persistence at the sub-step floor").
