@@ -30,6 +30,19 @@ class Runtime:
 
 _runtime: Runtime | None = None
 
+# A parallel loop on Taichi's CPU backend wakes its thread pool at every launch: ~100 us
+# whatever the loop holds (a serialized loop: ~25 us; benchmarks/bench_serial.py). Below
+# this many disks a batch's loops run serialized on the calling thread (docs/cell_solver.md,
+# "Serial launches of small batches"). Same bits either way: no kernel sums in parallel.
+SERIAL_BELOW_DISKS = 50000
+
+
+def serial_launches(n_disks: int) -> bool:
+    """Whether a batch of ``n_disks`` disks compiles its loops serialized: on the CPU
+    backend below :data:`SERIAL_BELOW_DISKS`, never on a GPU (one thread there)."""
+    rt = runtime_info()
+    return rt.resolved_arch in ("x64", "arm64") and n_disks < SERIAL_BELOW_DISKS
+
 
 def init(arch: str = "cpu", precision: str = "float64", *, quiet: bool = True) -> Runtime:
     """Initialise Taichi once for this process.

@@ -36,7 +36,7 @@ from typing import Sequence
 import numpy as np
 import taichi as ti
 
-from taichi_gem.backend import runtime_info
+from taichi_gem.backend import runtime_info, serial_launches
 from taichi_gem.packing import Packing
 from taichi_gem.params import ContactParams, SolverSettings
 
@@ -75,6 +75,13 @@ class CellBatch:
         Initial neighbour slots per disk M; grown automatically on overflow.
     bonds : bool or None
         Compile the bond logic in; default: when any cell's params are cohesive.
+
+    Attributes
+    ----------
+    serial : bool
+        Every kernel of this batch runs its loops serialized (compile-time flag): on the
+        CPU backend below ``backend.SERIAL_BELOW_DISKS`` disks, where waking the thread
+        pool costs more than the second core gives. The same bits either way.
     """
 
     def __init__(
@@ -109,6 +116,7 @@ class CellBatch:
         self.nd_np = sizes
         self.d0_np = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
         self.n = int(sizes.sum())
+        self.serial = serial_launches(self.n)  # compile-time: loops serialized (small batch)
         self.M = int(max_neighbours)
         self.r_np = np.concatenate([p.r for p in packings]).astype(np.float64)
         self.rmax_np = np.array([p.r.max() for p in packings])
@@ -297,7 +305,8 @@ class CellBatch:
         self.set_active(mask)
         kst.bond_contacts(self.M, self.d_cell, self.active, self.r, self.e_cnt, self.e_j,
                           self.e_own, self.dist, cn_a, ct_a, fac, float(gap_tol),
-                          int(bool(zero_at_bonding)), self.bond0, self.cnf, self.ctf, self.dref)
+                          int(bool(zero_at_bonding)), self.bond0, self.cnf, self.ctf, self.dref,
+                          self.serial)
         solver.update_contacts(self, mask.astype(bool))
         solver.compute_stress(self, mask.astype(bool))
 
@@ -341,7 +350,7 @@ class CellBatch:
         self.set_active(mask)
         kst.commit_disks(self.M, self.d_cell, self.active, self.r, self.H0, self.dE, self.s,
                          self.theta, self.du, self.e_cnt, self.e_own, self.T, self.bond,
-                         self.T0, self.bond0, self.features.bonds)
+                         self.T0, self.bond0, self.features.bonds, self.serial)
         Hp = np.einsum("cab,cbd->cad", np.eye(2) + self.dE_np, self.H0_np)
         self.H0_np[mask] = Hp[mask]
         self.dE_np[mask] = 0.0
@@ -417,7 +426,7 @@ class CellBatch:
         self._restore_cells(mask)
         self._forget_paths(mask)
         self.set_active(mask)
-        kst.zero_trial(self.d_cell, self.active, self.du)
+        kst.zero_trial(self.d_cell, self.active, self.du, self.serial)
         self.dE_np[mask] = 0.0
         self.dE.from_numpy(self.dE_np.astype(self.npf))
         self.err_np[mask] = 0

@@ -48,6 +48,7 @@ def update_contacts(
     N: ti.types.ndarray(), T: ti.types.ndarray(), status: ti.types.ndarray(),
     bond: ti.types.ndarray(), nvec: ti.types.ndarray(), dist: ti.types.ndarray(),
     lvec: ti.types.ndarray(), l0vec: ti.types.ndarray(), bonds: ti.template(),
+    serial: ti.template(),
 ):
     """Trial contact forces for step strain dE and fluctuations du (return mapping).
 
@@ -57,6 +58,7 @@ def update_contacts(
     Writes N, T, status, trial bond state, n, |l|, l and l0 at the entry. With
     ``bonds`` False the bond logic is compiled out.
     """
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -98,13 +100,14 @@ def disk_residual(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
     N: ti.types.ndarray(), T: ti.types.ndarray(), nvec: ti.types.ndarray(),
-    res: ti.types.ndarray(),
+    res: ti.types.ndarray(), serial: ti.template(),
 ):
     """Out-of-balance generalized force of every disk, (40) / (A.12), N.
 
     The owner i of a contact receives (-f, -T) and the other disk j receives (+f, -T):
     the moment of T t about either centre is -r T, divided by r in the generalized form.
     """
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -126,10 +129,11 @@ def cell_residual_stats(
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), status: ti.types.ndarray(),
     N: ti.types.ndarray(), T: ti.types.ndarray(), res: ti.types.ndarray(),
     rmax: ti.types.ndarray(), fscale: ti.types.ndarray(), nonfinite: ti.types.ndarray(),
-    rnorm: ti.types.ndarray(),
+    rnorm: ti.types.ndarray(), serial: ti.template(),
 ):
     """Per cell: largest disk residual |(F1, F2, M/r)| (N), its 2-norm over the disks (N)
     and mean |f| over active contacts (N)."""
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             big = 0.0
@@ -162,6 +166,7 @@ def cell_stress_fabric(
     N: ti.types.ndarray(), T: ti.types.ndarray(), nvec: ti.types.ndarray(),
     lvec: ti.types.ndarray(), bond: ti.types.ndarray(),
     sigma: ti.types.ndarray(), fabric: ti.types.ndarray(), counts: ti.types.ndarray(),
+    serial: ti.template(),
 ):
     """Homogenized stress (34), fabric (42) and contact counts of each cell.
 
@@ -169,6 +174,7 @@ def cell_stress_fabric(
     |Y| = det((I + dE) H0) * 1 mm; fabric[c] = (1/M) sum n (x) n over active contacts;
     counts[c] = (active contacts, sliding contacts, broken bonds).
     """
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             F = ti.Matrix.identity(float, 2) + dE[c]

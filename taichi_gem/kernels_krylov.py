@@ -13,9 +13,10 @@ import taichi as ti
 @ti.kernel
 def cell_dot(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    a: ti.types.ndarray(), b: ti.types.ndarray(), out: ti.types.ndarray(),
+    a: ti.types.ndarray(), b: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template(),
 ):
     """out[c] = sum over disks of cell c of a_i . b_i."""
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             acc = 0.0
@@ -28,9 +29,10 @@ def cell_dot(
 def lincomb(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     alpha: ti.types.ndarray(), x: ti.types.ndarray(),
-    beta: ti.types.ndarray(), y: ti.types.ndarray(), out: ti.types.ndarray(),
+    beta: ti.types.ndarray(), y: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template(),
 ):
     """out_i = alpha[c] x_i + beta[c] y_i (out may alias x or y)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -40,9 +42,10 @@ def lincomb(
 @ti.kernel
 def precondition(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), Minv: ti.types.ndarray(),
-    r: ti.types.ndarray(), z: ti.types.ndarray(),
+    r: ti.types.ndarray(), z: ti.types.ndarray(), serial: ti.template(),
 ):
     """z_i = Minv_i r_i (per-disk 3x3 block-Jacobi)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
             z[i] = Minv[i] @ r[i]
@@ -51,9 +54,10 @@ def precondition(
 @ti.kernel
 def remove_mean_translation(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    v: ti.types.ndarray(),
+    v: ti.types.ndarray(), serial: ti.template(),
 ):
     """Subtract each cell's mean translation from v: the constraint <u1> = 0 (24)."""
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             m = ti.Vector([0.0, 0.0])
@@ -78,9 +82,10 @@ def clamped(step, cap):
 @ti.kernel
 def add_clamped(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), r: ti.types.ndarray(),
-    frac: float, dx: ti.types.ndarray(), du: ti.types.ndarray(),
+    frac: float, dx: ti.types.ndarray(), du: ti.types.ndarray(), serial: ti.template(),
 ):
     """du_i += dx_i, each disk's translation and r*rotation capped at frac * r_i (mm)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
             du[i] += clamped(dx[i], frac * r[i])
@@ -103,8 +108,10 @@ def bicg_init(
     b: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
     rhat: ti.types.ndarray(), p: ti.types.ndarray(), v: ti.types.ndarray(),
     st: ti.types.ndarray(), conv: ti.types.ndarray(), iters: ti.types.ndarray(),
+    serial: ti.template(),
 ):
     """x = 0, r = rhat = b, p = v = 0; st = (|b|^2, 1, 1, 1, |b|, 0); a zero b converges."""
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             bb = 0.0
@@ -152,10 +159,12 @@ def bicg_kt_first(
     r: ti.types.ndarray(), rhat: ti.types.ndarray(), p: ti.types.ndarray(),
     phat: ti.types.ndarray(), v: ti.types.ndarray(), s: ti.types.ndarray(),
     x: ti.types.ndarray(), conv: ti.types.ndarray(), iters: ti.types.ndarray(),
+    serial: ti.template(),
 ):
     """p = r + beta (p - omega v), beta = (rho / rho_prev)(alpha / omega); phat = Minv p;
     v = K_T phat; alpha = rho / (rhat . v); s = r - alpha v; x += alpha phat; a cell whose
     |s| <= rtol |b| converges here (or breaks down when rhat . v = 0)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -164,10 +173,12 @@ def bicg_kt_first(
             pi = r[i] + beta * (p[i] - k[3] * v[i])
             p[i] = pi
             phat[i] = Minv[i] @ pi
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
             v[i] = _kt_row(i, c, kn, reg, shift, e_cnt, e_j, kt_J, phat)
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             k = st[c]
@@ -199,17 +210,20 @@ def bicg_kt_second(
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
     s: ti.types.ndarray(), z: ti.types.ndarray(), t: ti.types.ndarray(),
     rhat: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
-    conv: ti.types.ndarray(),
+    conv: ti.types.ndarray(), serial: ti.template(),
 ):
     """z = Minv s; t = K_T z; omega = (t . s)/(t . t); x += omega z; r = s - omega t;
     rho_new = rhat . r; converged when |r| <= rtol |b|, broken down when rho or omega is 0."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
             z[i] = Minv[i] @ s[i]
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
             t[i] = _kt_row(i, c, kn, reg, shift, e_cnt, e_j, kt_J, z)
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             k = st[c]

@@ -29,9 +29,10 @@ ERR_LOOSE = 128  # accepted at tol_stall after a stall (not an error: a flag)
 def effective_fractional(
     d_cell: ti.types.ndarray(), s: ti.types.ndarray(), du: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(), active: ti.types.ndarray(),
-    s_eff: ti.types.ndarray(),
+    s_eff: ti.types.ndarray(), serial: ti.template(),
 ):
     """Trial fractional coordinates s + H'^-1 du with H' = (I + dE) H0."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -43,9 +44,10 @@ def effective_fractional(
 def bin_count(
     d_cell: ti.types.ndarray(), s_eff: ti.types.ndarray(), active: ti.types.ndarray(),
     nbx: ti.types.ndarray(), nby: ti.types.ndarray(), b0: ti.types.ndarray(),
-    bin_of: ti.types.ndarray(), bin_cnt: ti.types.ndarray(),
+    bin_of: ti.types.ndarray(), bin_cnt: ti.types.ndarray(), serial: ti.template(),
 ):
     """Bin of every disk (wrapped fractional coordinates) and the count per bin."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -61,9 +63,10 @@ def bin_count(
 def bin_scan(
     b0: ti.types.ndarray(), nbx: ti.types.ndarray(), nby: ti.types.ndarray(),
     active: ti.types.ndarray(), bin_cnt: ti.types.ndarray(), bin_start: ti.types.ndarray(),
-    bin_fill: ti.types.ndarray(), d0: ti.types.ndarray(),
+    bin_fill: ti.types.ndarray(), d0: ti.types.ndarray(), serial: ti.template(),
 ):
     """Exclusive prefix sum of bin counts within each cell (items start at the cell's d0)."""
+    ti.loop_config(serialize=serial)
     for c in range(b0.shape[0]):
         if active[c] != 0:
             run = d0[c]
@@ -77,8 +80,10 @@ def bin_scan(
 def bin_fill_items(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), bin_of: ti.types.ndarray(),
     bin_start: ti.types.ndarray(), bin_fill: ti.types.ndarray(), items: ti.types.ndarray(),
+    serial: ti.template(),
 ):
     """Put each disk in its bin's item range (slot order arbitrary; sorted next)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
             b = bin_of[i]
@@ -90,9 +95,10 @@ def bin_fill_items(
 def bin_sort(
     b0: ti.types.ndarray(), nbx: ti.types.ndarray(), nby: ti.types.ndarray(),
     active: ti.types.ndarray(), bin_cnt: ti.types.ndarray(), bin_start: ti.types.ndarray(),
-    items: ti.types.ndarray(),
+    items: ti.types.ndarray(), serial: ti.template(),
 ):
     """Insertion-sort each bin's items by disk index (determinism)."""
+    ti.loop_config(serialize=serial)
     for c in range(b0.shape[0]):
         if active[c] != 0:
             for b in range(b0[c], b0[c] + nbx[c] * nby[c]):
@@ -115,9 +121,10 @@ def find_neighbours(
     bin_of: ti.types.ndarray(), bin_cnt: ti.types.ndarray(), bin_start: ti.types.ndarray(),
     items: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_k: ti.types.ndarray(),
-    e_own: ti.types.ndarray(), err: ti.types.ndarray(),
+    e_own: ti.types.ndarray(), err: ti.types.ndarray(), serial: ti.template(),
 ):
     """List every pair (i, j, k) with |l| < r_i + r_j + skin (mm) in the entries of i."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -171,9 +178,10 @@ def find_neighbours(
 def find_mates(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_k: ti.types.ndarray(),
-    e_mate: ti.types.ndarray(), err: ti.types.ndarray(),
+    e_mate: ti.types.ndarray(), err: ti.types.ndarray(), serial: ti.template(),
 ):
     """For every entry (i, j, k) the index of j's entry (j, i, -k)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -200,13 +208,14 @@ def transfer_history(
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_k: ti.types.ndarray(),
     e_own: ti.types.ndarray(), T0: ti.types.ndarray(), bond0: ti.types.ndarray(),
     cnf: ti.types.ndarray(), ctf: ti.types.ndarray(), dref: ti.types.ndarray(),
-    err: ti.types.ndarray(),
+    err: ti.types.ndarray(), serial: ti.template(),
 ):
     """Carry committed contact history (T0, bond state, strengths) into the new list.
 
     A bonded contact, or one carrying tangential force, that is missing from the new
     list sets ERR_LOST_CONTACT (the skin was too small for the motion since the build).
     """
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -249,12 +258,14 @@ def transfer_history(
 def drift_since_build(
     d_cell: ti.types.ndarray(), s_eff: ti.types.ndarray(), s_build: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(), active: ti.types.ndarray(),
-    drift: ti.types.ndarray(),
+    drift: ti.types.ndarray(), serial: ti.template(),
 ):
     """Per cell max |H' (s_eff - s_build)| (mm): non-affine motion since the list was built."""
+    ti.loop_config(serialize=serial)
     for c in range(drift.shape[0]):
         if active[c] != 0:
             drift[c] = 0.0
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:

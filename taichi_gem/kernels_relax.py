@@ -17,9 +17,10 @@ from taichi_gem.kernels_krylov import clamped
 def fire_power(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     Minv: ti.types.ndarray(), res: ti.types.ndarray(), v: ti.types.ndarray(),
-    z: ti.types.ndarray(), out: ti.types.ndarray(),
+    z: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template(),
 ):
     """z = Minv res per disk; out[c] = (v . res, v . v, z . z) per cell."""
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             P = 0.0
@@ -38,9 +39,10 @@ def fire_power(
 def fire_move(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), coef: ti.types.ndarray(),
     z: ti.types.ndarray(), r: ti.types.ndarray(), frac: float, v: ti.types.ndarray(),
-    du: ti.types.ndarray(),
+    du: ti.types.ndarray(), serial: ti.template(),
 ):
     """v = a v + (b + dt) z; du += dt v, capped per disk (coef[c] = (a, b, dt))."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:

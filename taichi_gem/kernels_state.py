@@ -12,10 +12,11 @@ def commit_disks(
     theta: ti.types.ndarray(), du: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), T: ti.types.ndarray(),
     bond: ti.types.ndarray(), T0: ti.types.ndarray(), bond0: ti.types.ndarray(),
-    bonds: ti.template(),
+    bonds: ti.template(), serial: ti.template(),
 ):
     """Fold the trial into the committed state: s += H'^-1 du, theta += du[2]/r,
     T0 = T, bond0 = bond; du = 0. (H0 and dE are per-cell and updated on the host.)"""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -32,8 +33,12 @@ def commit_disks(
 
 
 @ti.kernel
-def zero_trial(d_cell: ti.types.ndarray(), active: ti.types.ndarray(), du: ti.types.ndarray()):
+def zero_trial(
+    d_cell: ti.types.ndarray(), active: ti.types.ndarray(), du: ti.types.ndarray(),
+    serial: ti.template(),
+):
     """Discard the trial fluctuations of the masked cells."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         if active[d_cell[i]] != 0:
             du[i] = ti.Vector([0.0, 0.0, 0.0])
@@ -46,13 +51,14 @@ def bond_contacts(
     dist: ti.types.ndarray(), cn: ti.types.ndarray(), ct: ti.types.ndarray(),
     factor: ti.types.ndarray(), gap_tol: float, zero_at_bonding: ti.i32,
     bond0: ti.types.ndarray(), cnf: ti.types.ndarray(), ctf: ti.types.ndarray(),
-    dref: ti.types.ndarray(),
+    dref: ti.types.ndarray(), serial: ti.template(),
 ):
     """Bond every touching pair (overlap >= -gap_tol (r_i + r_j)) of the masked cells.
 
     Strength in force: cn[c] * factor[e] * 2 min(r_i, r_j) * 1 mm (N), likewise ct.
     With zero_at_bonding the bond's zero overlap is the current overlap (stress-free).
     """
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:

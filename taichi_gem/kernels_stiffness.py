@@ -39,9 +39,10 @@ def gather_apply(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), reg: float,
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
-    qc: ti.types.ndarray(), v: ti.types.ndarray(), y: ti.types.ndarray(),
+    qc: ti.types.ndarray(), v: ti.types.ndarray(), y: ti.types.ndarray(), serial: ti.template(),
 ):
     """Stage 2: y_i = sum of (+-dF_j, dT) over i's entries + reg*kn*v_i."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -62,11 +63,12 @@ def jacobian_response(
     dEdir: ti.types.ndarray(), use_dE: ti.i32,
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_own: ti.types.ndarray(),
     l0vec: ti.types.ndarray(), kt_J: ti.types.ndarray(), v: ti.types.ndarray(),
-    qc: ti.types.ndarray(),
+    qc: ti.types.ndarray(), serial: ti.template(),
 ):
     """Per owner entry the exact response q = (df_j, dT) = J (dl, dW) to
     (dE = dEdir[c] if use_dE, du = v): dl = dE l0 + v_j - v_i, dW = v_i[2] + v_j[2].
     J is the owner-frame block of :func:`operator_coefficients` (call it first)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -88,12 +90,13 @@ def cell_stress_linear(
     status: ti.types.ndarray(), N: ti.types.ndarray(), T: ti.types.ndarray(),
     nvec: ti.types.ndarray(), lvec: ti.types.ndarray(), l0vec: ti.types.ndarray(),
     sigma: ti.types.ndarray(), v: ti.types.ndarray(), qc: ti.types.ndarray(),
-    dsigma: ti.types.ndarray(),
+    dsigma: ti.types.ndarray(), serial: ti.template(),
 ):
     """Directional derivative of (34) for (dEdir[c], v), given qc = exact response.
 
     dSigma = -(1/|Y|) sum (df (x) l + f (x) dl) - Sigma tr((I + dE)^-1 dEdir).
     """
+    ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
             F = ti.Matrix.identity(float, 2) + dE[c]
@@ -164,11 +167,12 @@ def operator_coefficients(
     nvec: ti.types.ndarray(), dist: ti.types.ndarray(), lvec: ti.types.ndarray(),
     l0vec: ti.types.ndarray(),
     ks_n: ti.types.ndarray(), ks_k: ti.types.ndarray(), kt_J: ti.types.ndarray(),
-    Minv: ti.types.ndarray(),
+    Minv: ti.types.ndarray(), serial: ti.template(),
 ):
     """Per entry, in its disk's frame: K_S coefficients, exact block J_e (with the cell's
     slip spring slip_reg[c] * kt on sliding contacts); and the inverse of each disk's 3x3
     diagonal block of K_S + (reg + shift[c]) kn I (block Jacobi)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -210,9 +214,10 @@ def apply_ks(
     kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
     ks_n: ti.types.ndarray(), ks_k: ti.types.ndarray(),
-    v: ti.types.ndarray(), y: ti.types.ndarray(),
+    v: ti.types.ndarray(), y: ti.types.ndarray(), serial: ti.template(),
 ):
     """y = (K_S + (reg + shift[c]) kn I) v, one pass per disk (gather)."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
@@ -237,9 +242,10 @@ def apply_kt(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(),
-    kt_J: ti.types.ndarray(), v: ti.types.ndarray(), y: ti.types.ndarray(),
+    kt_J: ti.types.ndarray(), v: ti.types.ndarray(), y: ti.types.ndarray(), serial: ti.template(),
 ):
     """y = (K_T + (reg + shift[c]) kn I) v (exact Jacobian, shifted), one pass per disk."""
+    ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:

@@ -50,15 +50,15 @@ class StiffnessOperator:
         b = self.b
         if self.kind == "KS":
             ks.apply_ks(b.M, b.d_cell, b.active, b.kn, self.reg, b.shift, b.e_cnt, b.e_j,
-                        b.ks_n, b.ks_k, v, y)
+                        b.ks_n, b.ks_k, v, y, b.serial)
         else:
             ks.apply_kt(b.M, b.d_cell, b.active, b.kn, self.reg, b.shift, b.e_cnt, b.e_j,
-                        b.kt_J, v, y)
+                        b.kt_J, v, y, b.serial)
 
 
 def _dot(batch, a, c, out_key="d"):
     out = batch.cell_scal[out_key]
-    kk.cell_dot(batch.d0, batch.nd, batch.active, a, c, out)
+    kk.cell_dot(batch.d0, batch.nd, batch.active, a, c, out, batch.serial)
     return out.to_numpy().astype(np.float64)
 
 
@@ -67,7 +67,7 @@ def _lincomb(batch, alpha, x, beta, y, out):
     bb = batch.cell_scal["b"]
     a.from_numpy(np.asarray(alpha, dtype=batch.npf))
     bb.from_numpy(np.asarray(beta, dtype=batch.npf))
-    kk.lincomb(batch.d_cell, batch.active, a, x, bb, y, out)
+    kk.lincomb(batch.d_cell, batch.active, a, x, bb, y, out, batch.serial)
 
 
 def _safe_div(a, b):
@@ -92,7 +92,7 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     _lincomb(batch, zeros, rhs, zeros, rhs, x)  # x = 0
     _lincomb(batch, ones, rhs, zeros, rhs, r)  # r = b
     bnorm = np.where(mask, np.sqrt(np.abs(_dot(batch, r, r))), 0.0)
-    kk.precondition(batch.d_cell, batch.active, batch.Minv, r, z)
+    kk.precondition(batch.d_cell, batch.active, batch.Minv, r, z, batch.serial)
     _lincomb(batch, ones, z, zeros, z, p)
     rz = _dot(batch, r, z)
     iters = np.zeros(C, dtype=np.int64)
@@ -117,7 +117,7 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
         if not act.any():
             break
         batch.set_active(act)
-        kk.precondition(batch.d_cell, batch.active, batch.Minv, r, z)
+        kk.precondition(batch.d_cell, batch.active, batch.Minv, r, z, batch.serial)
         rz_new = _dot(batch, r, z)
         beta = _safe_div(rz_new, rz)
         rz = rz_new
@@ -143,15 +143,16 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     mask = np.asarray(mask, dtype=bool)
     st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
     b.set_active(mask)
-    kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters)
+    kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters, b.serial)
     b.forget_active()  # bicg_init and the iterations clear the flags of converged cells
     for k in range(maxit):
         if k % POLL_EVERY == 0 and not b.active.to_numpy().any():
             break
         kk.bicg_kt_first(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
-                         b.shift, b.e_cnt, b.e_j, b.kt_J, r, rhat, p, phat, v, s, x, conv, iters)
+                         b.shift, b.e_cnt, b.e_j, b.kt_J, r, rhat, p, phat, v, s, x, conv, iters,
+                         b.serial)
         kk.bicg_kt_second(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
-                          b.shift, b.e_cnt, b.e_j, b.kt_J, s, z, t, rhat, x, r, conv)
+                          b.shift, b.e_cnt, b.e_j, b.kt_J, s, z, t, rhat, x, r, conv, b.serial)
     b.set_active(mask)
     relres = b.bicg_state.to_numpy()[:, 5].astype(np.float64)
     ok = mask & (conv.to_numpy() != 0)

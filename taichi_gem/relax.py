@@ -53,7 +53,8 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
     alpha = np.full(C, ALPHA0)
     npos = np.zeros(C, dtype=np.int64)
     b.set_active(act)
-    kk.lincomb(b.d_cell, b.active, solver._scal(b, 0.0), v, solver._scal(b, 0.0, "b"), v, v)
+    kk.lincomb(b.d_cell, b.active, solver._scal(b, 0.0), v, solver._scal(b, 0.0, "b"), v, v,
+               b.serial)
     solver.update_contacts(b, act)
     solver.prepare_operators(b, act, shift=0.0)
     for k in range(int(cap[act].max())):
@@ -72,7 +73,7 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
                     solver.update_contacts(b, stale)
                 solver.prepare_operators(b, act, shift=0.0)
         b.set_active(act)
-        kr.fire_power(b.d0, b.nd, b.active, b.Minv, b.res, v, z, b.fire_sums)
+        kr.fire_power(b.d0, b.nd, b.active, b.Minv, b.res, v, z, b.fire_sums, b.serial)
         P, vv, zz = b.fire_sums.to_numpy().astype(np.float64).T
         vv, zz = np.sqrt(np.maximum(vv, 0.0)), np.sqrt(np.maximum(zz, 0.0))
         up = act & (P > 0)
@@ -90,8 +91,9 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
         coef = np.column_stack([np.where(up, 1.0 - alpha_now, 0.0),
                                 np.where(up, mix, 0.0), dt])
         b.fire_coef.from_numpy(coef.astype(b.npf))
-        kr.fire_move(b.d_cell, b.active, b.fire_coef, z, b.r, st.max_step_fraction, v, b.du)
-        kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
+        kr.fire_move(b.d_cell, b.active, b.fire_coef, z, b.r, st.max_step_fraction, v, b.du,
+                     b.serial)
+        kk.remove_mean_translation(b.d0, b.nd, b.active, b.du, b.serial)
         solver.update_contacts(b, act)
         steps[act] += 1
     solver._ratios(b, np.asarray(cells, dtype=bool))

@@ -103,7 +103,7 @@ def rebuild_neighbours(batch, mask) -> None:
     b = batch
     mask = np.asarray(mask, dtype=bool)
     b.set_active(mask)
-    kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff)
+    kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff, b.serial)
     Hp = trial_cell_matrices(b)
     area = np.abs(np.linalg.det(Hp))
     w1 = area / np.linalg.norm(Hp[:, :, 1], axis=1)  # distance between faces s1 = const
@@ -139,13 +139,15 @@ def rebuild_neighbours(batch, mask) -> None:
     while True:
         old = _snapshot_entries(b)
         b.bin_cnt.fill(0)
-        kn_.bin_count(b.d_cell, b.s_eff, b.active, b.nbx, b.nby, b.b0, b.bin_of, b.bin_cnt)
-        kn_.bin_scan(b.b0, b.nbx, b.nby, b.active, b.bin_cnt, b.bin_start, b.bin_fill, b.d0)
-        kn_.bin_fill_items(b.d_cell, b.active, b.bin_of, b.bin_start, b.bin_fill, b.items)
-        kn_.bin_sort(b.b0, b.nbx, b.nby, b.active, b.bin_cnt, b.bin_start, b.items)
+        kn_.bin_count(b.d_cell, b.s_eff, b.active, b.nbx, b.nby, b.b0, b.bin_of, b.bin_cnt,
+                      b.serial)
+        kn_.bin_scan(b.b0, b.nbx, b.nby, b.active, b.bin_cnt, b.bin_start, b.bin_fill, b.d0,
+                     b.serial)
+        kn_.bin_fill_items(b.d_cell, b.active, b.bin_of, b.bin_start, b.bin_fill, b.items, b.serial)
+        kn_.bin_sort(b.b0, b.nbx, b.nby, b.active, b.bin_cnt, b.bin_start, b.items, b.serial)
         kn_.find_neighbours(b.M, b.d_cell, b.r, b.s_eff, b.H0, b.dE, b.skin, b.active,
                             b.nbx, b.nby, b.b0, b.bin_of, b.bin_cnt, b.bin_start, b.items,
-                            b.e_cnt, b.e_j, b.e_k, b.e_own, b.err)
+                            b.e_cnt, b.e_j, b.e_k, b.e_own, b.err, b.serial)
         err = b.err.to_numpy()
         if np.any(err[mask] & kn_.ERR_OVERFLOW):
             _grow_entries(b, old, int(np.ceil(b.M * 1.5)))
@@ -153,9 +155,9 @@ def rebuild_neighbours(batch, mask) -> None:
             b.err.from_numpy(err & ~kn_.ERR_OVERFLOW)
             continue
         break
-    kn_.find_mates(b.M, b.d_cell, b.active, b.e_cnt, b.e_j, b.e_k, b.e_mate, b.err)
+    kn_.find_mates(b.M, b.d_cell, b.active, b.e_cnt, b.e_j, b.e_k, b.e_mate, b.err, b.serial)
     kn_.transfer_history(b.M, b.d_cell, b.active, *old, b.e_cnt, b.e_j, b.e_k, b.e_own,
-                         b.T0, b.bond0, b.cnf, b.ctf, b.dref, b.err)
+                         b.T0, b.bond0, b.cnf, b.ctf, b.dref, b.err, b.serial)
     s_build = b.s_build.to_numpy()
     s_build[np.repeat(mask, b.nd_np)] = b.s_eff.to_numpy()[np.repeat(mask, b.nd_np)]
     b.s_build.from_numpy(s_build)
@@ -218,8 +220,8 @@ def lists_stale(batch, mask) -> np.ndarray:
     """
     b = batch
     b.set_active(mask)
-    kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff)
-    kn_.drift_since_build(b.d_cell, b.s_eff, b.s_build, b.H0, b.dE, b.active, b.drift)
+    kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff, b.serial)
+    kn_.drift_since_build(b.d_cell, b.s_eff, b.s_build, b.H0, b.dE, b.active, b.drift, b.serial)
     drift = b.drift.to_numpy().astype(np.float64)
     F = np.einsum("cab,cbd->cad", trial_cell_matrices(b), np.linalg.inv(b.H_build_np))
     smin = np.linalg.svd(F, compute_uv=False)[:, -1]
@@ -236,9 +238,9 @@ def update_contacts(batch, mask) -> None:
     kc.update_contacts(b.M, b.d_cell, b.r, b.s, b.du, b.H0, b.dE, b.kn, b.kt, b.mu, b.active,
                        b.e_cnt, b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf, b.ctf, b.dref,
                        b.N, b.T, b.status, b.bond, b.nvec, b.dist, b.lvec, b.l0vec,
-                       b.features.bonds)
+                       b.features.bonds, b.serial)
     kc.disk_residual(b.M, b.d_cell, b.active, b.e_cnt, b.e_own, b.e_mate, b.N, b.T, b.nvec,
-                     b.res)
+                     b.res, b.serial)
 
 
 def residual_stats(batch, mask):
@@ -246,7 +248,7 @@ def residual_stats(batch, mask):
     b = batch
     b.set_active(mask)
     kc.cell_residual_stats(b.M, b.d0, b.nd, b.active, b.e_cnt, b.e_own, b.status, b.N, b.T,
-                           b.res, b.rmax, b.fscale, b.nonfinite, b.rnorm)
+                           b.res, b.rmax, b.fscale, b.nonfinite, b.rnorm, b.serial)
     b.rnorm_np = b.rnorm.to_numpy().astype(np.float64)
     return (b.rmax.to_numpy().astype(np.float64), b.fscale.to_numpy().astype(np.float64),
             b.nonfinite.to_numpy().astype(bool))
@@ -270,7 +272,7 @@ def prepare_operators(batch, mask, slip_reg=None, shift=None) -> None:
     ks.operator_coefficients(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, st.reg, b.shift,
                              st.slip_factor, b.slip_reg, b.e_cnt, b.e_own, b.e_mate, b.status,
                              b.N, b.T, b.nvec, b.dist, b.lvec, b.l0vec, b.ks_n, b.ks_k,
-                             b.kt_J, b.Minv)
+                             b.kt_J, b.Minv, b.serial)
 
 
 def _ratios(b, mask):
@@ -294,7 +296,7 @@ def compute_stress(batch, mask) -> None:
     b = batch
     b.set_active(mask)
     kc.cell_stress_fabric(b.M, b.d0, b.nd, b.active, b.H0, b.dE, b.e_cnt, b.e_own, b.status,
-                          b.N, b.T, b.nvec, b.lvec, b.bond, b.sigma, b.fabric, b.counts)
+                          b.N, b.T, b.nvec, b.lvec, b.bond, b.sigma, b.fabric, b.counts, b.serial)
 
 
 # --------------------------------------------------------------------------- solve
@@ -398,8 +400,8 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
         # step with a backtracking line search on the residual 2-norm
         b.du_prev.copy_from(b.du)
         b.set_active(go)
-        kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, x, b.du)
-        kk.remove_mean_translation(b.d0, b.nd, b.active, b.du)
+        kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, x, b.du, b.serial)
+        kk.remove_mean_translation(b.d0, b.nd, b.active, b.du, b.serial)
         merit = b.merit_np.copy()
         update_contacts(b, go)
         new, bad_new = _ratios(b, go)
@@ -410,7 +412,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
             b.set_active(trying)
             # du = du_prev + alpha * step  (step = du - du_prev of the full try)
             kk.lincomb(b.d_cell, b.active, _scal(b, 0.5), b.du, _scal(b, 0.5, "b"),
-                       b.du_prev, b.du)
+                       b.du_prev, b.du, b.serial)
             update_contacts(b, trying)
             r2, bad2 = _ratios(b, trying)
             new[trying] = r2[trying]
@@ -422,7 +424,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
         if worse.any():
             b.set_active(worse)
             kk.lincomb(b.d_cell, b.active, _scal(b, 0.0), b.du, _scal(b, 1.0, "b"),
-                       b.du_prev, b.du)
+                       b.du_prev, b.du, b.serial)
             update_contacts(b, worse)
             r3, b3 = _ratios(b, worse)
             new[worse], bad_new[worse] = r3[worse], b3[worse]
@@ -597,7 +599,7 @@ def _substep_cells(batch, dE, m) -> StepReport:
     b = batch
     b._restore_cells(m)
     b.set_active(m)
-    kst.zero_trial(b.d_cell, b.active, b.du)  # the whole step's du is no guess for a part
+    kst.zero_trial(b.d_cell, b.active, b.du, b.serial)  # the whole step's du is no guess for a part
     if _worth_compacting(b, m):
         return _in_compact_batch(b, dE, m)
     C, st = b.C, b.settings
@@ -645,7 +647,7 @@ def _substep_cells(batch, dE, m) -> StepReport:
             h[c], wins[c] = half, 0
         if again.any():
             b.set_active(again)
-            kst.zero_trial(b.d_cell, b.active, b.du)
+            kst.zero_trial(b.d_cell, b.active, b.du, b.serial)
         go = on | again
     for c in cells:  # a failed cell keeps the part it got through: no whole-step retry
         b.cell_path[c] = path[c]
@@ -708,10 +710,11 @@ def tangent(batch, mask=None) -> np.ndarray:
         zero.fill(0)
         b.set_active(mask)
         ks.jacobian_response(b.M, b.d_cell, b.active, b.dEdir, 1, b.e_cnt, b.e_j, b.e_own,
-                             b.l0vec, b.kt_J, zero, b.qc)
+                             b.l0vec, b.kt_J, zero, b.qc, b.serial)
         ks.gather_apply(b.M, b.d_cell, b.active, b.kn, 0.0, b.e_cnt, b.e_own, b.e_mate, b.qc,
-                        zero, rhs)
-        kk.lincomb(b.d_cell, b.active, _scal(b, -1.0), rhs, _scal(b, 0.0, "b"), rhs, rhs)  # -gather
+                        zero, rhs, b.serial)
+        kk.lincomb(b.d_cell, b.active, _scal(b, -1.0), rhs, _scal(b, 0.0, "b"), rhs, rhs,
+                   b.serial)  # -gather
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
             kr = pcg(b, op, rhs, x, sym, rtol, TANGENT_KRYLOV * st.max_krylov)
@@ -726,12 +729,12 @@ def tangent(batch, mask=None) -> np.ndarray:
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.tangent_relres = np.where(relres <= b.tangent_relres, b.tangent_relres, relres)
         b.set_active(mask)
-        kk.remove_mean_translation(b.d0, b.nd, b.active, x)
+        kk.remove_mean_translation(b.d0, b.nd, b.active, x, b.serial)
         ks.jacobian_response(b.M, b.d_cell, b.active, b.dEdir, 1, b.e_cnt, b.e_j, b.e_own,
-                             b.l0vec, b.kt_J, x, b.qc)
+                             b.l0vec, b.kt_J, x, b.qc, b.serial)
         ks.cell_stress_linear(b.M, b.d0, b.nd, b.active, b.H0, b.dE, b.dEdir, b.e_cnt, b.e_j,
                               b.e_own, b.status, b.N, b.T, b.nvec, b.lvec, b.l0vec, b.sigma, x,
-                              b.qc, b.dsigma)
+                              b.qc, b.dsigma, b.serial)
         out[:, :, a] = tensor_to_voigt_stress(b.dsigma.to_numpy().astype(np.float64))
     # the residual scratch was overwritten: restore it
     update_contacts(b, mask)

@@ -180,6 +180,38 @@ def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
     assert np.array_equal(alone.tangent()[0], mixed.tangent()[1]), "tangent depends on the batch"
 
 
+def test_serial_and_parallel_loops_give_the_same_bits(ti_runtime):
+    """A small batch runs its loops serialized on the CPU, a big one in parallel
+    (backend.serial_launches). No kernel sums across threads, so both modes give the same
+    bits: stress, fluctuations, tangent, iterations and contact counts, over steps with
+    sliding, bond breaks in a weakly bonded cell and neighbour-list rebuilds."""
+    cells = [jammed_hex(6, 6, seed=6), hexagonal_packing(4, 4, 0.5), jammed_hex(8, 6, seed=8)]
+    params = [ContactParams(), ContactParams(kn=80.0, kt=20.0, phi_deg=10.0, cn=0.02, ct=0.02),
+              ContactParams(phi_deg=40.0)]
+    steps = [-3e-4 * U22 + 2e-4 * U12, 4e-3 * U11 - 2e-3 * U22] + [-4e-3 * U22 + 6e-3 * U12] * 3
+    thin_skin = SolverSettings(tol_eq=1e-11, tangent_rtol=1e-12, skin=0.02)  # lists rebuilt
+    runs = []
+    for serial in (True, False):
+        b = batch_of(cells, params, thin_skin)
+        b.serial = serial
+        b.bond_initial_contacts(cells=np.array([False, True, False]))
+        out, rebuilds = [], 0
+        for dE in steps:
+            rep = b.solve(dE)
+            rebuilds += rep.rebuilds
+            out += [b.stress().copy(), b.du.to_numpy(), b.contact_counts(), rep.iterations,
+                    rep.krylov_iterations, rep.converged]
+            b.commit()
+        out.append(b.tangent())
+        runs.append((out, rebuilds))
+    (ser, rb), (par, _) = runs
+    counts = ser[2::6]
+    assert counts[-1][1, 2] > 0 and counts[-1][:, 1].sum() > 0 and rb > 0, \
+        f"the path must slide, break bonds and rebuild lists: counts {counts}, rebuilds {rb}"
+    for k, (a, c) in enumerate(zip(ser, par)):
+        assert np.array_equal(a, c), f"item {k} differs between serial and parallel loops"
+
+
 def test_same_inputs_same_outputs(ti_runtime):
     out = []
     for _ in range(2):
@@ -400,7 +432,7 @@ def test_step_cap_limits_each_disk(ti_runtime):
     b.work["x"].from_numpy(dx)
     b.du.fill(0)
     b.set_active(np.ones(1, np.int32))
-    kk.add_clamped(b.d_cell, b.active, b.r, 0.05, b.work["x"], b.du)
+    kk.add_clamped(b.d_cell, b.active, b.r, 0.05, b.work["x"], b.du, b.serial)
     du = b.du.to_numpy()
     cap = 0.05 * b.r_np[0]
     assert np.allclose(du[0], [0.6 * cap, 0.8 * cap, -cap], rtol=1e-12), du[0]
