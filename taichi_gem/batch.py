@@ -117,6 +117,7 @@ class CellBatch:
         self.d0_np = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
         self.n = int(sizes.sum())
         self.serial = serial_launches(self.n)  # compile-time: loops serialized (small batch)
+        self._cpu = rt.resolved_arch in ("x64", "arm64")
         self.M = int(max_neighbours)
         self.r_np = np.concatenate([p.r for p in packings]).astype(np.float64)
         self.rmax_np = np.array([p.r.max() for p in packings])
@@ -262,7 +263,7 @@ class CellBatch:
         """Refuse packings whose overlaps exceed ``limit`` times the smaller radius."""
         M = self.M
         dist = self.entries(self.dist)
-        cnt = self.e_cnt.to_numpy()
+        cnt = self.host(self.e_cnt)
         own = self.entries(self.e_own)
         j = self.entries(self.e_j)
         valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
@@ -388,9 +389,9 @@ class CellBatch:
         n, M = self.n, self.M
         out = {"M": M, "H0": self.H0_np[c].copy(), "H_build": self.H_build_np[c].copy()}
         for k in self._RESTART_DISK:
-            out[k] = getattr(self, k).to_numpy()[sl].copy()
+            out[k] = self.host(getattr(self, k))[sl].copy()
         for k in self._RESTART_ENTRY:
-            a = getattr(self, k).to_numpy()
+            a = self.host(getattr(self, k))
             out[k] = a.reshape((M, n) + a.shape[1:])[:, sl].copy()
         return out
 
@@ -400,7 +401,7 @@ class CellBatch:
         cells = [c for c in list(self._pre_restart) if mask[c]]
         if not cells:
             return
-        arrays = {k: getattr(self, k).to_numpy() for k in self._RESTART_DISK + self._RESTART_ENTRY}
+        arrays = {k: self.host(getattr(self, k)) for k in self._RESTART_DISK + self._RESTART_ENTRY}
         for c in cells:
             old = self._pre_restart.pop(c)
             self._pending_cracks.pop(c, None)
@@ -438,7 +439,7 @@ class CellBatch:
         M = self.M
         b0 = self.entries(self.bond0)
         b1 = self.entries(self.bond)
-        cnt = self.e_cnt.to_numpy()
+        cnt = self.host(self.e_cnt)
         own = self.entries(self.e_own)
         valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
         valid &= np.repeat(mask, self.nd_np)[:, None]
@@ -468,7 +469,7 @@ class CellBatch:
         crack log; ``load_state`` restores it bitwise, so a resumed run continues exactly.
         Take it after ``commit`` (the trial step strain is not saved).
         """
-        out = {k: getattr(self, k).to_numpy() for k in self._STATE_ARRAYS}
+        out = {k: self.host(getattr(self, k)) for k in self._STATE_ARRAYS}
         out.update(M=np.array(self.M), H0=self.H0_np.copy(), H_build=self.H_build_np.copy(),
                    step_index=np.array(self.step_index), rebuilds=np.array(self.rebuilds),
                    n=np.array(self.n), C=np.array(self.C),
@@ -507,7 +508,7 @@ class CellBatch:
     # ------------------------------------------------------------------ results
     def stress(self) -> np.ndarray:
         """(C, 2, 2) homogenized stress (34) of the trial state, MPa, tension-positive."""
-        return self.sigma.to_numpy().astype(np.float64)
+        return self.host(self.sigma).astype(np.float64)
 
     def stress_voigt(self) -> np.ndarray:
         """(C, 3) Voigt stress [S11, S22, S12] (symmetric part), MPa."""
@@ -517,18 +518,37 @@ class CellBatch:
 
     def fabric_tensor(self) -> np.ndarray:
         """(C, 2, 2) fabric tensor P (42) of the trial contacts."""
-        return self.fabric.to_numpy().astype(np.float64)
+        return self.host(self.fabric).astype(np.float64)
+
+    def host(self, arr) -> np.ndarray:
+        """A copy of the Taichi array ``arr`` as a NumPy array (``arr.to_numpy()``).
+
+        On the CPU backend a scalar array of 1 or 2 dimensions is copied by a kernel that
+        writes straight into a new NumPy array: ``to_numpy`` allocates through Taichi and
+        launches a parallel copy, ~160 us for a small array against ~35 us
+        (docs/cell_solver.md, "Serial launches of small batches"). Same values.
+        """
+        from taichi.lang._ndarray import ScalarNdarray
+        from taichi.lang.util import to_numpy_type
+
+        from taichi_gem import kernels_state as kst
+
+        if self._cpu and isinstance(arr, ScalarNdarray) and len(arr.shape) in (1, 2):
+            out = np.empty(arr.shape, dtype=to_numpy_type(arr.dtype))
+            (kst.copy_1d if len(arr.shape) == 1 else kst.copy_2d)(arr, out, self.serial)
+            return out
+        return arr.to_numpy()
 
     def contact_counts(self) -> np.ndarray:
         """(C, 3) int: active contacts, sliding contacts, broken bonds."""
-        return self.counts.to_numpy()
+        return self.host(self.counts)
 
     def positions(self) -> np.ndarray:
         """(n, 2) trial disk centres x = H' s + du (mm), all cells."""
         Hp = np.einsum("cab,cbd->cad", np.eye(2) + self.dE_np, self.H0_np)
         cell = np.repeat(np.arange(self.C), self.nd_np)
-        s = self.s.to_numpy().astype(np.float64)
-        du = self.du.to_numpy().astype(np.float64)
+        s = self.host(self.s).astype(np.float64)
+        du = self.host(self.du).astype(np.float64)
         return np.einsum("nab,nb->na", Hp[cell], s) + du[:, :2]
 
     def contacts(self, c: int) -> dict:
@@ -536,7 +556,7 @@ class CellBatch:
         status, bond state); for tests, plots and output."""
         M = self.M
         sl = self.cell_slice(c)
-        cnt = self.e_cnt.to_numpy()[sl]
+        cnt = self.host(self.e_cnt)[sl]
         own = self.entries(self.e_own)[sl]
         status = self.entries(self.status)[sl]
         valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0)
@@ -557,7 +577,7 @@ class CellBatch:
     def entries(self, arr) -> np.ndarray:
         """An entry array as numpy (n, M, ...): row i holds disk i's slots (slot-major
         storage e = q*n + i underneath)."""
-        a = arr.to_numpy()
+        a = self.host(arr)
         return a.reshape((self.M, self.n) + a.shape[1:]).swapaxes(0, 1)
 
     def mask(self, cells=None) -> np.ndarray:

@@ -73,3 +73,19 @@ def bond_contacts(
                         cnf[e] = cn[c] * factor[e] * w
                         ctf[e] = ct[c] * factor[e] * w
                         dref[e] = delta if zero_at_bonding != 0 else 0.0
+
+
+@ti.kernel
+def copy_1d(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=1), serial: ti.template()):
+    """dst = src, element by element (dst a host NumPy array on the CPU: written in place)."""
+    ti.loop_config(serialize=serial)
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+
+
+@ti.kernel
+def copy_2d(src: ti.types.ndarray(ndim=2), dst: ti.types.ndarray(ndim=2), serial: ti.template()):
+    """dst = src for 2-D scalar arrays (see :func:`copy_1d`)."""
+    ti.loop_config(serialize=serial)
+    for i, j in ti.ndrange(src.shape[0], src.shape[1]):
+        dst[i, j] = src[i, j]

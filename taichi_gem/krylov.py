@@ -59,7 +59,7 @@ class StiffnessOperator:
 def _dot(batch, a, c, out_key="d"):
     out = batch.cell_scal[out_key]
     kk.cell_dot(batch.d0, batch.nd, batch.active, a, c, out, batch.serial)
-    return out.to_numpy().astype(np.float64)
+    return batch.host(out).astype(np.float64)
 
 
 def _lincomb(batch, alpha, x, beta, y, out):
@@ -146,7 +146,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters, b.serial)
     b.forget_active()  # bicg_init and the iterations clear the flags of converged cells
     for k in range(maxit):
-        if k % POLL_EVERY == 0 and not b.active.to_numpy().any():
+        if k % POLL_EVERY == 0 and not b.host(b.active).any():
             break
         kk.bicg_kt_first(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
                          b.shift, b.e_cnt, b.e_j, b.kt_J, r, rhat, p, phat, v, s, x, conv, iters,
@@ -154,7 +154,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
         kk.bicg_kt_second(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
                           b.shift, b.e_cnt, b.e_j, b.kt_J, s, z, t, rhat, x, r, conv, b.serial)
     b.set_active(mask)
-    relres = b.bicg_state.to_numpy()[:, 5].astype(np.float64)
-    ok = mask & (conv.to_numpy() != 0)
-    return KrylovResult(np.where(mask, iters.to_numpy(), 0).astype(np.int64),
+    relres = b.host(b.bicg_state)[:, 5].astype(np.float64)
+    ok = mask & (b.host(conv) != 0)
+    return KrylovResult(np.where(mask, b.host(iters), 0).astype(np.int64),
                         np.where(mask, relres, 0.0), ok)

@@ -74,7 +74,7 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
                 solver.prepare_operators(b, act, shift=0.0)
         b.set_active(act)
         kr.fire_power(b.d0, b.nd, b.active, b.Minv, b.res, v, z, b.fire_sums, b.serial)
-        P, vv, zz = b.fire_sums.to_numpy().astype(np.float64).T
+        P, vv, zz = b.host(b.fire_sums).astype(np.float64).T
         vv, zz = np.sqrt(np.maximum(vv, 0.0)), np.sqrt(np.maximum(zz, 0.0))
         up = act & (P > 0)
         down = act & ~up

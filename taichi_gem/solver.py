@@ -148,7 +148,7 @@ def rebuild_neighbours(batch, mask) -> None:
         kn_.find_neighbours(b.M, b.d_cell, b.r, b.s_eff, b.H0, b.dE, b.skin, b.active,
                             b.nbx, b.nby, b.b0, b.bin_of, b.bin_cnt, b.bin_start, b.items,
                             b.e_cnt, b.e_j, b.e_k, b.e_own, b.err, b.serial)
-        err = b.err.to_numpy()
+        err = b.host(b.err)
         if np.any(err[mask] & kn_.ERR_OVERFLOW):
             _grow_entries(b, old, int(np.ceil(b.M * 1.5)))
             grown = True
@@ -158,8 +158,8 @@ def rebuild_neighbours(batch, mask) -> None:
     kn_.find_mates(b.M, b.d_cell, b.active, b.e_cnt, b.e_j, b.e_k, b.e_mate, b.err, b.serial)
     kn_.transfer_history(b.M, b.d_cell, b.active, *old, b.e_cnt, b.e_j, b.e_k, b.e_own,
                          b.T0, b.bond0, b.cnf, b.ctf, b.dref, b.err, b.serial)
-    s_build = b.s_build.to_numpy()
-    s_build[np.repeat(mask, b.nd_np)] = b.s_eff.to_numpy()[np.repeat(mask, b.nd_np)]
+    s_build = b.host(b.s_build)
+    s_build[np.repeat(mask, b.nd_np)] = b.host(b.s_eff)[np.repeat(mask, b.nd_np)]
     b.s_build.from_numpy(s_build)
     b.H_build_np[mask] = Hp[mask]
     b.rebuilds += 1
@@ -192,8 +192,8 @@ def _grow_entries(b, old, M_new):
     arrays are cleared: the caller recomputes them (``update_contacts``) for every cell
     that keeps its trial state."""
     M_old = b.M
-    host = [a.to_numpy() for a in old]
-    mates = b.e_mate.to_numpy()  # of the lists in ``old``: find_mates has not run since
+    host = [b.host(a) for a in old]
+    mates = b.host(b.e_mate)  # of the lists in ``old``: find_mates has not run since
     b._alloc_entries(M_new)
 
     def widen(a, fill=0):
@@ -222,7 +222,7 @@ def lists_stale(batch, mask) -> np.ndarray:
     b.set_active(mask)
     kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff, b.serial)
     kn_.drift_since_build(b.d_cell, b.s_eff, b.s_build, b.H0, b.dE, b.active, b.drift, b.serial)
-    drift = b.drift.to_numpy().astype(np.float64)
+    drift = b.host(b.drift).astype(np.float64)
     F = np.einsum("cab,cbd->cad", trial_cell_matrices(b), np.linalg.inv(b.H_build_np))
     smin = np.linalg.svd(F, compute_uv=False)[:, -1]
     skin = b.settings.skin * b.rmean_np
@@ -249,9 +249,9 @@ def residual_stats(batch, mask):
     b.set_active(mask)
     kc.cell_residual_stats(b.M, b.d0, b.nd, b.active, b.e_cnt, b.e_own, b.status, b.N, b.T,
                            b.res, b.rmax, b.fscale, b.nonfinite, b.rnorm, b.serial)
-    b.rnorm_np = b.rnorm.to_numpy().astype(np.float64)
-    return (b.rmax.to_numpy().astype(np.float64), b.fscale.to_numpy().astype(np.float64),
-            b.nonfinite.to_numpy().astype(bool))
+    b.rnorm_np = b.host(b.rnorm).astype(np.float64)
+    return (b.host(b.rmax).astype(np.float64), b.host(b.fscale).astype(np.float64),
+            b.host(b.nonfinite).astype(bool))
 
 
 def prepare_operators(batch, mask, slip_reg=None, shift=None) -> None:
@@ -452,7 +452,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
     b.err_np[last] |= kn_.ERR_LOOSE
     failed = mask & ~conv
     b.err_np[failed] |= kn_.ERR_NOT_CONVERGED
-    b.err_np |= b.err.to_numpy() & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
+    b.err_np |= b.host(b.err) & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
     compute_stress(b, mask)
     return StepReport(conv, iters, kry, resid, b.err_np.copy(),
                       b.rebuilds - rebuilds0, fire)
@@ -544,7 +544,7 @@ def _begin(batch, dE, m) -> None:
     sticky = kn_.ERR_LOST_CONTACT | kn_.ERR_NO_MATE  # per solve, not for ever
     batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV
                          | kn_.ERR_STALLED | kn_.ERR_LOOSE | sticky)
-    err = batch.err.to_numpy()
+    err = batch.host(batch.err)
     if np.any(err[m] & sticky):
         err[m] &= ~sticky
         batch.err.from_numpy(err)
@@ -735,7 +735,7 @@ def tangent(batch, mask=None) -> np.ndarray:
         ks.cell_stress_linear(b.M, b.d0, b.nd, b.active, b.H0, b.dE, b.dEdir, b.e_cnt, b.e_j,
                               b.e_own, b.status, b.N, b.T, b.nvec, b.lvec, b.l0vec, b.sigma, x,
                               b.qc, b.dsigma, b.serial)
-        out[:, :, a] = tensor_to_voigt_stress(b.dsigma.to_numpy().astype(np.float64))
+        out[:, :, a] = tensor_to_voigt_stress(b.host(b.dsigma).astype(np.float64))
     # the residual scratch was overwritten: restore it
     update_contacts(b, mask)
     out[~mask] = 0.0
@@ -748,10 +748,10 @@ def _symmetric_cells(b) -> np.ndarray:
     T = b.entries(b.T)
     status = b.entries(b.status)
     own = b.entries(b.e_own)
-    cnt = b.e_cnt.to_numpy()
+    cnt = b.host(b.e_cnt)
     valid = (np.arange(M)[None, :] < cnt[:, None]) & (own != 0) & (status != 0)
     bad_disk = np.any(valid & ((np.abs(T) > 0) | (status == 2)), axis=1)
-    du = np.abs(b.du.to_numpy()).max(axis=1)
+    du = np.abs(b.host(b.du)).max(axis=1)
     cell = np.repeat(np.arange(b.C), b.nd_np)
     bad = np.zeros(b.C, dtype=bool)
     np.logical_or.at(bad, cell, bad_disk | (du > 0))
