@@ -89,21 +89,33 @@ def cell_kt(batch, c, reg=None) -> sp.csr_matrix:
     gets J_e S and block (i, j) gets J_e, with S = diag(-1, -1, 1). Call after
     :func:`taichi_gem.solver.prepare_operators`.
     """
+    return cell_kts(batch, [c], reg)[0]
+
+
+def cell_kts(batch, cells, reg=None) -> list:
+    """:func:`cell_kt` of each of ``cells`` (one copy of the batch's entry arrays)."""
     M = batch.M
-    sl = batch.cell_slice(c)
-    n = sl.stop - sl.start
-    cnt = batch.e_cnt.to_numpy()[sl]
-    J = batch.entries(batch.kt_J)[sl].astype(np.float64)
-    jj = batch.entries(batch.e_j)[sl] - sl.start
-    valid = np.arange(M)[None, :] < cnt[:, None]
-    ii, qq = np.nonzero(valid)
-    Je = J[ii, qq]
-    S = np.diag([-1.0, -1.0, 1.0])
-    blocks = np.concatenate([Je @ S, Je])
-    bi = np.concatenate([ii, ii])
-    bj = np.concatenate([ii, jj[ii, qq]])
-    rows = (3 * bi[:, None, None] + np.arange(3)[None, :, None]) + 0 * np.arange(3)[None, None, :]
-    cols = (3 * bj[:, None, None] + np.arange(3)[None, None, :]) + 0 * np.arange(3)[None, :, None]
-    K = sp.coo_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, 3 * n))
+    cnt_all = batch.host(batch.e_cnt)
+    J_all = batch.entries(batch.kt_J)
+    jj_all = batch.entries(batch.e_j)
     reg = batch.settings.reg if reg is None else reg
-    return (K + reg * batch.params[c].kn * sp.identity(3 * n)).tocsr()
+    S = np.diag([-1.0, -1.0, 1.0])
+    out = []
+    for c in cells:
+        sl = batch.cell_slice(c)
+        n = sl.stop - sl.start
+        cnt = cnt_all[sl]
+        J = J_all[sl].astype(np.float64)
+        jj = jj_all[sl] - sl.start
+        valid = np.arange(M)[None, :] < cnt[:, None]
+        ii, qq = np.nonzero(valid)
+        Je = J[ii, qq]
+        blocks = np.concatenate([Je @ S, Je])
+        bi = np.concatenate([ii, ii])
+        bj = np.concatenate([ii, jj[ii, qq]])
+        three = np.arange(3)
+        rows = 3 * bi[:, None, None] + three[None, :, None] + 0 * three[None, None, :]
+        cols = 3 * bj[:, None, None] + three[None, None, :] + 0 * three[None, :, None]
+        K = sp.coo_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, 3 * n))
+        out.append((K + reg * batch.params[c].kn * sp.identity(3 * n)).tocsr())
+    return out

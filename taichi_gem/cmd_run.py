@@ -333,6 +333,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                    loose_cell_solves=int(material.stats.loose_cells),
                    rescues=int(material.stats.rescues),
                    tangent_fallbacks=int(material.stats.tangent_fallbacks),
+                   tangent_direct=int(material.stats.tangent_direct),
                    substepped_cells=int(material.stats.substepped_cells),
                    updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
         (out / "run.json").write_text(json.dumps(doc, indent=2) + "\n")

@@ -102,6 +102,10 @@ class CellStats:
         Cell tangents (summed over trials) replaced by the cell's committed tangent because
         their condensation solves ended above ``TANGENT_FALLBACK_RELRES`` (or broke down,
         or gave a non-finite value).
+    tangent_direct : int
+        Cell tangents (summed over trials) whose condensation solves missed the Krylov
+        tolerance and were done by a sparse LU of the cell's K_T instead
+        (``CellBatch.tangent_direct``, :func:`taichi_gem.solver.tangent`).
     loose_cells : int
         Cell solves (summed over trials) accepted at ``tol_stall`` after a stall
         (error bit ``ERR_LOOSE``; see :class:`~taichi_gem.params.SolverSettings`).
@@ -121,6 +125,7 @@ class CellStats:
     last_failure: str = ""
     tangent_warnings: int = 0
     tangent_fallbacks: int = 0
+    tangent_direct: int = 0
     loose_cells: int = 0
     rescues: int = 0
     substepped_cells: int = 0
@@ -249,6 +254,7 @@ class CellMaterial:
         self.stats.tangent_s += time.perf_counter() - t1
         if np.any(b.err_np & ERR_KRYLOV):
             self.stats.tangent_warnings += 1
+        self.stats.tangent_direct += int(np.count_nonzero(b.tangent_direct))
         failed = ~(b.tangent_relres <= TANGENT_FALLBACK_RELRES) \
             | ~np.isfinite(tangent).all((1, 2))
         if failed.any() and self.committed_tangent is not None:

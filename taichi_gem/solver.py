@@ -688,9 +688,11 @@ def tangent(batch, mask=None) -> np.ndarray:
     tangential force and a zero step; BiCGSTAB otherwise), then
     C[:, a] = dSigma/dE_a + dSigma/du . z_a. Call after a converged solve. The solves'
     tolerance is ``settings.tangent_rtol``, but not below ``TANGENT_RTOL_EPS`` units of
-    roundoff of the batch's precision (float32: 1.2e-4; float64: no change). Cells that
-    miss it get ``ERR_KRYLOV``; ``batch.tangent_relres`` (C,) holds each cell's worst
-    relative residual of the three solves (NaN if one broke down).
+    roundoff of the batch's precision (float32: 1.2e-4; float64: no change). A cell whose
+    Krylov solve misses it (a collapsing cell: K_T near-singular or indefinite) is solved
+    by a sparse LU of its assembled K_T (scipy; ``batch.tangent_direct`` (C,) marks them).
+    Cells that miss it even so get ``ERR_KRYLOV``; ``batch.tangent_relres`` (C,) holds
+    each cell's worst relative residual of the three solves (NaN if one broke down).
     """
     b = batch
     st = b.settings
@@ -704,6 +706,8 @@ def tangent(batch, mask=None) -> np.ndarray:
     zero = b.work["t"]
     prepare_operators(b, mask, st.tangent_slip_reg)
     b.tangent_relres = np.zeros(b.C)  # worst relative residual of the three solves (NaN kept)
+    b.tangent_direct = np.zeros(b.C, dtype=bool)  # cells solved by sparse LU (some direction)
+    factors = {}  # cell -> (K_T, its LU) or None (singular), for the three directions
     for a in range(3):
         relres = np.zeros(b.C)
         b.dEdir.from_numpy(np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)).astype(b.npf))
@@ -726,6 +730,14 @@ def tangent(batch, mask=None) -> np.ndarray:
             kr = bicgstab(b, op, rhs, x, rest, rtol, TANGENT_KRYLOV * st.max_krylov)
             ok |= kr.converged
             relres = np.where(rest, kr.relres, relres)
+        # both Krylov methods missed (a collapsing cell, K_T near-singular or indefinite):
+        # a sparse LU of the cell's assembled K_T, the same operator
+        direct = mask & ~ok
+        if direct.any():
+            ok_d, rel_d = _direct_solves(b, rhs, x, direct, rtol, factors)
+            ok |= ok_d
+            relres = np.where(direct, rel_d, relres)
+            b.tangent_direct |= ok_d
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.tangent_relres = np.where(relres <= b.tangent_relres, b.tangent_relres, relres)
         b.set_active(mask)
@@ -740,6 +752,43 @@ def tangent(batch, mask=None) -> np.ndarray:
     update_contacts(b, mask)
     out[~mask] = 0.0
     return out
+
+
+def _direct_solves(b, rhs, x, cells, rtol, factors):
+    """K_T x = rhs by sparse LU (scipy) for the masked cells; x is written for them.
+
+    ``factors`` caches each cell's (K_T, LU) across the three directions (None: K_T
+    exactly singular). Returns (ok, relres), (C,) each: relres = |K_T x - rhs| / |rhs|
+    (NaN where the LU failed or gave a non-finite x), ok where relres <= rtol.
+    """
+    import scipy.sparse.linalg as spla
+
+    from taichi_gem.assemble import cell_kts
+
+    idx = [int(c) for c in np.flatnonzero(cells)]
+    new = [c for c in idx if c not in factors]
+    for c, K in zip(new, cell_kts(b, new)):
+        try:
+            factors[c] = (K, spla.splu(K.tocsc()))
+        except RuntimeError:  # "Factor is exactly singular"
+            factors[c] = None
+    r = b.host(rhs).astype(np.float64)
+    xs = b.host(x)
+    relres = np.full(b.C, np.nan)
+    for c in idx:
+        if factors[c] is None:
+            continue
+        K, lu = factors[c]
+        sl = b.cell_slice(c)
+        rc = r[sl].ravel()
+        xc = lu.solve(rc)
+        if not np.all(np.isfinite(xc)):
+            continue
+        nr = float(np.linalg.norm(rc))
+        relres[c] = float(np.linalg.norm(K @ xc - rc)) / nr if nr > 0 else 0.0
+        xs[sl] = xc.reshape(-1, 3)
+    x.from_numpy(xs.astype(b.npf))
+    return cells & (relres <= rtol), relres
 
 
 def _symmetric_cells(b) -> np.ndarray:

@@ -111,6 +111,33 @@ def test_tangent_after_a_loaded_step_matches_finite_differences(ti_runtime):
     assert err < tol(1e-6, 1e-3), f"C {C}\nFD {Cfd}\nrel err {err:.2e}"
 
 
+def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
+    """When both Krylov methods miss the condensation tolerance (here: starved of
+    iterations, as a collapsing cell's near-singular K_T starves them), the cell's three
+    solves fall back to a sparse LU of its assembled K_T: the same C as the converged
+    Krylov solves (to 1e-9 of its size), no ERR_KRYLOV, and the cells are marked."""
+    from dataclasses import replace
+
+    from taichi_gem.generate import default_packing_path
+    from taichi_gem.kernels_neighbors import ERR_KRYLOV
+    from taichi_gem.packing import read_packing
+
+    Cs = []
+    for starve in (False, True):
+        b = equilibrated([read_packing(default_packing_path()), jammed_hex(8, 6, seed=8)],
+                         ContactParams(kn=50.0, kt=35.0, phi_deg=25.0))
+        rep = b.solve(-1e-3 * U22 + 1e-3 * U12)
+        assert rep.all_converged and b.contact_counts()[0, 1] > 0, "no sliding contact"
+        if starve:
+            b.settings = replace(b.settings, max_krylov=1)  # 20 iterations for the tangent
+        Cs.append(b.tangent())
+        assert (b.err_np & ERR_KRYLOV).max() == 0 and np.all(b.tangent_relres <= 1e-12), \
+            f"starved={starve}: relres {b.tangent_relres}"
+        assert np.all(b.tangent_direct == starve), f"direct solves: {b.tangent_direct}"
+    err = np.abs(Cs[1] - Cs[0]).max() / np.abs(Cs[0]).max()
+    assert err < tol(1e-9, 1e-4), f"LU tangent differs from the Krylov one by {err:.2e}"
+
+
 def test_contacts_and_stress_match_a_brute_force_search(ti_runtime):
     """Frictionless: N = kn * overlap from positions alone; Sigma (34) and (40) recomputed."""
     kn = 50.0
