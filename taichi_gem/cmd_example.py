@@ -30,7 +30,7 @@ from pathlib import Path
 EXAMPLES = ("biaxial", "bending")
 # a few minutes for three pressures; with few Gauss points a stalled cell is cheaper to
 # bisect with the whole mesh than to sub-step in every trial (docs/cell_solver.md)
-REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64, "cell_substeps": 1}
+REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64, "cell_substeps": 1, "rtol": 1e-6}
 REDUCED_BENDING = {"nx": 4, "ny": 1}  # the load steps stay: the curve needs them
 
 
@@ -78,6 +78,7 @@ def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
         size = (REDUCED["nx"], REDUCED["ny"], REDUCED["steps"])
     if not full:
         data["solver"]["cell_substeps"] = REDUCED["cell_substeps"]
+        data["solver"]["rtol"] = REDUCED["rtol"]
     if size is not None:
         n_full = data["path"]["steps"]
         data["mesh"]["nx"], data["mesh"]["ny"], data["path"]["steps"] = (int(v) for v in size)
