@@ -29,8 +29,11 @@ from pathlib import Path
 
 EXAMPLES = ("biaxial", "bending")
 # a few minutes for three pressures; with few Gauss points a stalled cell is cheaper to
-# bisect with the whole mesh than to sub-step in every trial (docs/cell_solver.md)
-REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64, "cell_substeps": 1, "rtol": 1e-6}
+# bisect with the whole mesh than to sub-step in every trial (docs/cell_solver.md); the
+# macro tolerance and backtracking stay as they were measured for it (the full scene's
+# rtol 3e-4 and backtracks 3 are for the 512-point mesh, see biaxial.toml)
+REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64, "cell_substeps": 1, "rtol": 1e-6,
+           "backtracks": 0}
 REDUCED_BENDING = {"nx": 4, "ny": 1}  # the load steps stay: the curve needs them
 
 
@@ -79,6 +82,7 @@ def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
     if not full:
         data["solver"]["cell_substeps"] = REDUCED["cell_substeps"]
         data["solver"]["rtol"] = REDUCED["rtol"]
+        data["solver"]["backtracks"] = REDUCED["backtracks"]
     if size is not None:
         n_full = data["path"]["steps"]
         data["mesh"]["nx"], data["mesh"]["ny"], data["path"]["steps"] = (int(v) for v in size)
