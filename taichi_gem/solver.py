@@ -734,10 +734,9 @@ def tangent(batch, mask=None) -> np.ndarray:
         # a sparse LU of the cell's assembled K_T, the same operator
         direct = mask & ~ok
         if direct.any():
-            ok_d, rel_d = _direct_solves(b, rhs, x, direct, rtol, factors)
-            ok |= ok_d
-            relres = np.where(direct, rel_d, relres)
-            b.tangent_direct |= ok_d
+            used, relres = _direct_solves(b, rhs, x, direct, relres, factors)
+            ok |= direct & (relres <= rtol)
+            b.tangent_direct |= used
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.tangent_relres = np.where(relres <= b.tangent_relres, b.tangent_relres, relres)
         b.set_active(mask)
@@ -754,12 +753,14 @@ def tangent(batch, mask=None) -> np.ndarray:
     return out
 
 
-def _direct_solves(b, rhs, x, cells, rtol, factors):
-    """K_T x = rhs by sparse LU (scipy) for the masked cells; x is written for them.
+def _direct_solves(b, rhs, x, cells, relres, factors):
+    """K_T x = rhs by sparse LU (scipy) for the masked cells.
 
-    ``factors`` caches each cell's (K_T, LU) across the three directions (None: K_T
-    exactly singular). Returns (ok, relres), (C,) each: relres = |K_T x - rhs| / |rhs|
-    (NaN where the LU failed or gave a non-finite x), ok where relres <= rtol.
+    A cell's x is replaced where the LU's relative residual |K_T x - rhs| / |rhs| beats
+    its Krylov one (``relres``, (C,), NaN if that broke down); a singular K_T or a
+    non-finite LU solution keeps the Krylov x. ``factors`` caches each cell's (K_T, LU)
+    across the three directions (None: exactly singular). Returns (used, relres): (C,)
+    bool, the cells whose x now comes from the LU, and the updated relative residuals.
     """
     import scipy.sparse.linalg as spla
 
@@ -774,7 +775,8 @@ def _direct_solves(b, rhs, x, cells, rtol, factors):
             factors[c] = None
     r = b.host(rhs).astype(np.float64)
     xs = b.host(x)
-    relres = np.full(b.C, np.nan)
+    relres = relres.copy()
+    used = np.zeros(b.C, dtype=bool)
     for c in idx:
         if factors[c] is None:
             continue
@@ -782,13 +784,14 @@ def _direct_solves(b, rhs, x, cells, rtol, factors):
         sl = b.cell_slice(c)
         rc = r[sl].ravel()
         xc = lu.solve(rc)
-        if not np.all(np.isfinite(xc)):
-            continue
         nr = float(np.linalg.norm(rc))
-        relres[c] = float(np.linalg.norm(K @ xc - rc)) / nr if nr > 0 else 0.0
-        xs[sl] = xc.reshape(-1, 3)
-    x.from_numpy(xs.astype(b.npf))
-    return cells & (relres <= rtol), relres
+        rel = float(np.linalg.norm(K @ xc - rc)) / nr if nr > 0 else 0.0
+        if np.all(np.isfinite(xc)) and not rel >= relres[c]:  # better, or Krylov broke down
+            xs[sl] = xc.reshape(-1, 3)
+            relres[c], used[c] = rel, True
+    if used.any():
+        x.from_numpy(xs.astype(b.npf))
+    return used, relres
 
 
 def _symmetric_cells(b) -> np.ndarray:
