@@ -83,6 +83,7 @@ def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
         data["solver"]["cell_substeps"] = REDUCED["cell_substeps"]
         data["solver"]["rtol"] = REDUCED["rtol"]
         data["solver"]["backtracks"] = REDUCED["backtracks"]
+        data["cells"]["tangent_lu"] = False
     if size is not None:
         n_full = data["path"]["steps"]
         data["mesh"]["nx"], data["mesh"]["ny"], data["path"]["steps"] = (int(v) for v in size)

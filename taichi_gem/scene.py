@@ -116,6 +116,7 @@ class CellSpec:
     max_newton: int = 200
     pcg_rtol: float = 0.3
     tangent_rtol: float = 1e-8
+    tangent_lu: bool = False
 
 
 @dataclass(frozen=True)
@@ -423,6 +424,7 @@ def _cells(source, data, base: Path) -> CellSpec:
                        check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
         tangent_rtol=t.get("tangent_rtol", "float", 1e-8, "(of the condensation residual)",
                            check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
+        tangent_lu=t.get("tangent_lu", "bool", False),
     )
     if spec.bonds != "none" and spec.cn_MPa == 0 and spec.ct_MPa == 0:
         t.fail("bonds", spec.bonds, "needs a bond strength: cn_MPa or ct_MPa > 0")

@@ -688,9 +688,10 @@ def tangent(batch, mask=None) -> np.ndarray:
     tangential force and a zero step; BiCGSTAB otherwise), then
     C[:, a] = dSigma/dE_a + dSigma/du . z_a. Call after a converged solve. The solves'
     tolerance is ``settings.tangent_rtol``, but not below ``TANGENT_RTOL_EPS`` units of
-    roundoff of the batch's precision (float32: 1.2e-4; float64: no change). A cell whose
-    Krylov solve misses it (a collapsing cell: K_T near-singular or indefinite) is solved
-    by a sparse LU of its assembled K_T (scipy; ``batch.tangent_direct`` (C,) marks them).
+    roundoff of the batch's precision (float32: 1.2e-4; float64: no change). With
+    ``settings.tangent_lu`` a cell whose Krylov solve misses it (a collapsing cell: K_T
+    near-singular or indefinite) is solved by a sparse LU of its assembled K_T (scipy;
+    ``batch.tangent_direct`` (C,) marks them).
     Cells that miss it even so get ``ERR_KRYLOV``; ``batch.tangent_relres`` (C,) holds
     each cell's worst relative residual of the three solves (NaN if one broke down).
     """
@@ -733,7 +734,7 @@ def tangent(batch, mask=None) -> np.ndarray:
         # both Krylov methods missed (a collapsing cell, K_T near-singular or indefinite):
         # a sparse LU of the cell's assembled K_T, the same operator
         direct = mask & ~ok
-        if direct.any():
+        if st.tangent_lu and direct.any():
             used, relres = _direct_solves(b, rhs, x, direct, relres, factors)
             ok |= direct & (relres <= rtol)
             b.tangent_direct |= used

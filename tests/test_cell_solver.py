@@ -112,9 +112,9 @@ def test_tangent_after_a_loaded_step_matches_finite_differences(ti_runtime):
 
 
 def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
-    """When both Krylov methods miss the condensation tolerance (here: starved of
-    iterations, as a collapsing cell's near-singular K_T starves them), the cell's three
-    solves fall back to a sparse LU of its assembled K_T: the same C as the converged
+    """With settings.tangent_lu, when both Krylov methods miss the condensation tolerance
+    (here: starved of iterations, as a collapsing cell's near-singular K_T starves them),
+    the cell's three solves fall back to a sparse LU of its assembled K_T: the same C as the converged
     Krylov solves (to 1e-9 of its size), no ERR_KRYLOV, and the cells are marked."""
     from dataclasses import replace
 
@@ -129,7 +129,8 @@ def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
         rep = b.solve(-1e-3 * U22 + 1e-3 * U12)
         assert rep.all_converged and b.contact_counts()[0, 1] > 0, "no sliding contact"
         if starve:
-            b.settings = replace(b.settings, max_krylov=1)  # 20 iterations for the tangent
+            # 20 iterations for the tangent, and the LU on (settings.tangent_lu)
+            b.settings = replace(b.settings, max_krylov=1, tangent_lu=True)
         Cs.append(b.tangent())
         assert (b.err_np & ERR_KRYLOV).max() == 0 and np.all(b.tangent_relres <= 1e-12), \
             f"starved={starve}: relres {b.tangent_relres}"
