@@ -22,6 +22,11 @@ class Runtime:
     resolved_arch: str
 
     @property
+    def on_cpu(self) -> bool:
+        """Whether the resolved backend is Taichi's CPU one (x64 or arm64)."""
+        return self.resolved_arch in ("x64", "arm64", "cpu")
+
+    @property
     def np_float(self):
         import numpy as np
 
@@ -40,8 +45,7 @@ SERIAL_BELOW_DISKS = 50000
 def serial_launches(n_disks: int) -> bool:
     """Whether a batch of ``n_disks`` disks compiles its loops serialized: on the CPU
     backend below :data:`SERIAL_BELOW_DISKS`, never on a GPU (one thread there)."""
-    rt = runtime_info()
-    return rt.resolved_arch in ("x64", "arm64") and n_disks < SERIAL_BELOW_DISKS
+    return runtime_info().on_cpu and n_disks < SERIAL_BELOW_DISKS
 
 
 def init(arch: str = "cpu", precision: str = "float64", *, quiet: bool = True) -> Runtime:

@@ -35,7 +35,10 @@ from typing import Sequence
 
 import numpy as np
 import taichi as ti
+from taichi.lang._ndarray import ScalarNdarray
+from taichi.lang.util import to_numpy_type
 
+from taichi_gem import kernels_state as kst
 from taichi_gem.backend import runtime_info, serial_launches
 from taichi_gem.packing import Packing
 from taichi_gem.params import ContactParams, SolverSettings
@@ -117,7 +120,6 @@ class CellBatch:
         self.d0_np = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
         self.n = int(sizes.sum())
         self.serial = serial_launches(self.n)  # compile-time: loops serialized (small batch)
-        self._cpu = rt.resolved_arch in ("x64", "arm64")
         self.M = int(max_neighbours)
         self.r_np = np.concatenate([p.r for p in packings]).astype(np.float64)
         self.rmax_np = np.array([p.r.max() for p in packings])
@@ -286,7 +288,6 @@ class CellBatch:
         ``cn``, ``ct`` default to each cell's ContactParams; ``factors`` is an optional
         (n*M,) multiplier per entry (random strengths). Requires ``features.bonds``.
         """
-        from taichi_gem import kernels_state as kst
         from taichi_gem import solver
 
         if not self.features.bonds:
@@ -340,7 +341,6 @@ class CellBatch:
     def _fold_trial(self, mask, record: bool) -> list:
         """Fold the trial of the masked cells into their committed state (the kernel part of
         :meth:`commit`); broken bonds go to the crack log (``record``) or are returned."""
-        from taichi_gem import kernels_state as kst
 
         n_before = len(self.cracks)
         if self.features.bonds:
@@ -420,7 +420,6 @@ class CellBatch:
 
     def revert(self, cells=None) -> None:
         """Discard the trial state of the (masked) cells (back to the last commit)."""
-        from taichi_gem import kernels_state as kst
         from taichi_gem import solver
 
         mask = self.mask(cells).astype(bool)
@@ -528,12 +527,7 @@ class CellBatch:
         launches a parallel copy, ~160 us for a small array against ~35 us
         (docs/cell_solver.md, "Serial launches of small batches"). Same values.
         """
-        from taichi.lang._ndarray import ScalarNdarray
-        from taichi.lang.util import to_numpy_type
-
-        from taichi_gem import kernels_state as kst
-
-        if self._cpu and isinstance(arr, ScalarNdarray) and len(arr.shape) in (1, 2):
+        if self.runtime.on_cpu and isinstance(arr, ScalarNdarray) and len(arr.shape) in (1, 2):
             out = np.empty(arr.shape, dtype=to_numpy_type(arr.dtype))
             (kst.copy_1d if len(arr.shape) == 1 else kst.copy_2d)(arr, out, self.serial)
             return out

@@ -757,7 +757,7 @@ class _Batch:
 def _default_mode():
     from taichi_gem.backend import runtime_info
 
-    return "cells" if runtime_info().resolved_arch in ("x64", "arm64", "cpu") else "flat"
+    return "cells" if runtime_info().on_cpu else "flat"
 
 
 @dataclass(frozen=True)
