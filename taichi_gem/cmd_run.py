@@ -95,7 +95,8 @@ def build_problem(scene) -> Problem:
     quad = quadrature(mesh)
     params = ContactParams(kn=cs.kn_N_per_mm, kt=cs.kt_N_per_mm, phi_deg=cs.phi_deg,
                            cn=cs.cn_MPa, ct=cs.ct_MPa)
-    settings = SolverSettings(tol_eq=cs.tol_eq, max_newton=cs.max_newton, pcg_rtol=cs.pcg_rtol,
+    settings = SolverSettings(tol_eq=cs.tol_eq, tol_stall=cs.tol_stall,
+                              max_newton=cs.max_newton, pcg_rtol=cs.pcg_rtol,
                               tangent_rtol=cs.tangent_rtol, tangent_lu=cs.tangent_lu,
                               max_substeps=scene.solver.cell_substeps,
                               max_restarts=scene.solver.cell_restarts)

@@ -113,6 +113,7 @@ class CellSpec:
     bond_spread: float = 0.0
     seed: int = 0
     tol_eq: float = 1e-8
+    tol_stall: float = 1e-3
     max_newton: int = 200
     pcg_rtol: float = 0.3
     tangent_rtol: float = 1e-8
@@ -205,7 +206,8 @@ class Scene:
     fingerprint : str
         sha256 of what determines the results (mesh, cells and the packing file, loads,
         path): a checkpoint resumes only a scene with the same fingerprint; ``[run]``,
-        ``[solver]`` and ``[[probe]]`` may change between a run and its resumption.
+        ``[solver]``, ``[[probe]]`` and the cell solver's tolerances in ``[cells]``
+        (``CELL_SOLVER_KEYS``) may change between a run and its resumption.
     probes : tuple of ProbeSpec
     """
 
@@ -419,6 +421,8 @@ def _cells(source, data, base: Path) -> CellSpec:
         seed=t.get("seed", "int", 0, "", *_nonneg),
         tol_eq=t.get("tol_eq", "float", 1e-8, "(of the mean contact force)",
                      check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
+        tol_stall=t.get("tol_stall", "float", 1e-3, "(of the mean contact force)",
+                        check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
         max_newton=t.get("max_newton", "int", 200, "iterations", *_pos),
         pcg_rtol=t.get("pcg_rtol", "float", 0.3, "(of the Newton residual)",
                        check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
@@ -426,6 +430,8 @@ def _cells(source, data, base: Path) -> CellSpec:
                            check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
         tangent_lu=t.get("tangent_lu", "bool", False),
     )
+    if spec.tol_stall < spec.tol_eq:
+        t.fail("tol_stall", spec.tol_stall, f"must be at least tol_eq = {spec.tol_eq:g}")
     if spec.bonds != "none" and spec.cn_MPa == 0 and spec.ct_MPa == 0:
         t.fail("bonds", spec.bonds, "needs a bond strength: cn_MPa or ct_MPa > 0")
     t.done()
@@ -566,9 +572,16 @@ def parse_scene(data: dict, source: str = "<scene>", base: Path | None = None) -
     return Scene(source, run, mesh, cells, solver, path, disp, loads, fingerprint, probes)
 
 
+# [cells] keys that say how a cell is solved, not what it is: like [solver], they may
+# change between a run and its resumption (e.g. to switch the LU tangent fallback on).
+CELL_SOLVER_KEYS = ("tol_eq", "tol_stall", "max_newton", "pcg_rtol", "tangent_rtol", "tangent_lu")
+
+
 def _fingerprint(data, mesh: MeshSpec, cells: CellSpec) -> str:
     h = hashlib.sha256()
     keep = {k: v for k, v in data.items() if k not in ("run", "solver", "probe")}
+    if isinstance(keep.get("cells"), dict):
+        keep["cells"] = {k: v for k, v in keep["cells"].items() if k not in CELL_SOLVER_KEYS}
     h.update(json.dumps(keep, sort_keys=True, default=str).encode())
     for p in (mesh.file, cells.path):
         if p is not None:

@@ -77,6 +77,12 @@ def test_scene_parses_with_defaults_and_path_factors(tmp_path):
     assert again.fingerprint == s.fingerprint, "[run] must not change the fingerprint"
     moved = load_scene(scene_file(tmp_path, TINY.replace("[2, 2]", "[2, 3]"), "c.toml"))
     assert moved.fingerprint != s.fingerprint, "the path must change the fingerprint"
+    how = load_scene(scene_file(tmp_path, TINY.replace("[cells]", "[cells]\ntangent_lu = true\n"
+                                                       "pcg_rtol = 0.1"), "d.toml"))
+    assert how.fingerprint == s.fingerprint, "the cell solver's tolerances must not change it"
+    what = load_scene(scene_file(tmp_path, TINY.replace("[cells]", "[cells]\nphi_deg = 30.0"),
+                                 "e.toml"))
+    assert what.fingerprint != s.fingerprint, "the contact law must change the fingerprint"
 
 
 BAD = [
@@ -85,6 +91,7 @@ BAD = [
     ("[cells]", "[cells]\nfriction = 0.5", r"\[cells\] friction = 0.5: unknown key"),
     ("[cells]", "[cells]\nphi_deg = 95.0", r"phi_deg = 95 degrees: must lie in \[0, 90\)"),
     ("[cells]", "[cells]\ntol_eq = true", r"tol_eq = true .*must be a number"),
+    ("[cells]", "[cells]\ntol_stall = 1e-9", r"\[cells\] tol_stall = 1e-09: must be at least tol_eq"),
     ("hex_ny = 4", "hex_ny = 3", r"hex_ny = 3 rows: must be an even number"),
     ('bonds = "initial"', 'bonds = "glued"', r"bonds = 'glued': must be one of"),
     ("width_mm = 1.0", "width_mm = 0.0", r"\[mesh\] width_mm = 0 mm: must be > 0"),
@@ -236,10 +243,12 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     from taichi_gem.cmd_run import build_problem
 
     text = TINY.replace("[solver]", "[solver]\nrescue_restarts = 3").replace(
-        'bonds = "initial"', 'bonds = "initial"\npcg_rtol = 0.1\ntangent_rtol = 1e-5')
+        'bonds = "initial"', 'bonds = "initial"\npcg_rtol = 0.1\ntangent_rtol = 1e-5\n'
+        'tol_stall = 0.02\ntangent_lu = true')
     mat = build_problem(load_scene(scene_file(tmp_path, text))).material
     assert mat.rescue_restarts == 3 and mat.batch.settings.pcg_rtol == 0.1
     assert mat.batch.settings.tangent_rtol == 1e-5
+    assert mat.batch.settings.tol_stall == 0.02 and mat.batch.settings.tangent_lu
     assert mat.batch.settings.max_restarts == 0, "restarts stay off until the rescue"
     assert mat.rescue_substeps == 8 and mat.batch.settings.max_substeps == 1, "only in the rescue"
     text = TINY.replace("[solver]", "[solver]\ncell_substeps = 4\nrescue_substeps = 16\n"
