@@ -17,7 +17,10 @@ linear material converges in 1. Where the trial tangent is singular (a softening
 its limit, a cell whose contacts all slide in one direction), that iteration uses the
 committed tangent instead (a modified-Newton iteration: slower, but it goes on). With
 ``backtracks > 0`` a :class:`~macro.material.MaterialFailure` at a corrected iterate halves
-that correction (up to ``backtracks`` times) before it counts. A
+that correction (up to ``backtracks`` times) before it counts. With ``max_strain_growth =
+g > 0`` a correction is shortened, before it is tried, so that no Gauss-point strain
+increment of the step exceeds g times the largest of the predictor's (a trust region: a
+softening tangent's correction can be many times too long). A
 :class:`~macro.material.MaterialFailure`, a singular committed tangent too, a non-finite
 value or ``max_iter`` iterations end the step with
 ``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
@@ -199,6 +202,7 @@ def solve_step(
     uatol: float | None = None,
     max_iter: int = 25,
     backtracks: int = 0,
+    max_strain_growth: float = 0.0,
 ) -> StepResult:
     """Newton iterations for one quasi-static load step (see the module docstring).
 
@@ -230,6 +234,11 @@ def solve_step(
         to this many times per iteration, before the step fails (0: fail at once). The
         correction of a softening tangent can overshoot far into a region where the
         material has no state (a cell without equilibrium), while a shorter one does not.
+    max_strain_growth : float
+        When > 0: a correction is scaled down (before its trial) to the longest one that
+        keeps every component of every Gauss point's step strain ``E_step`` within this
+        many times the largest component of the predictor's; 0 leaves corrections alone.
+        Near the solution corrections are small, so it does not slow convergence there.
 
     Returns
     -------
@@ -276,6 +285,9 @@ def solve_step(
             halved += 1
             continue
         halved = 0
+        if du_last is None and max_strain_growth > 0:  # the predictor's trial: the radius
+            peak = float(np.abs(E_step).max())
+            cap = max_strain_growth * peak if peak > 0 else np.inf
         trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
         f_int = assemble_internal_force(quad, trial.stress, thickness)
         R = f_int - f_ext
@@ -303,9 +315,23 @@ def solve_step(
         if iterations >= max_iter:
             msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
             return result(False, trial, reactions, ref, msg, iterations)
+        if max_strain_growth > 0:
+            du_f = du_f * _trust_scale(quad, u - state.u, free, du_f, cap)
         u[free] += du_f
         du_last = du_f
         iterations += 1
+
+
+def _trust_scale(quad, du_step, free, du_f, cap) -> float:
+    """The largest s in [0, 1] with |E(du_step + s du_f)| <= cap in every component of every
+    Gauss point (E linear in u: componentwise e + s d within [-cap, cap])."""
+    e = gauss_strain(quad, du_step)
+    full = np.zeros_like(du_step)
+    full[free] = du_f
+    d = gauss_strain(quad, full)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(d > 0, (cap - e) / d, np.where(d < 0, (cap + e) / -d, np.inf))
+    return float(np.clip(room.min(), 0.0, 1.0))
 
 
 def solve_path(
@@ -362,7 +388,7 @@ def solve_path(
         then the last resort of a controlled step at its own floor. 0: off.
     **newton
         Passed to :func:`solve_step` (``thickness``, ``rtol``, ``atol``, ``utol``, ``uatol``,
-        ``max_iter``, ``backtracks``).
+        ``max_iter``, ``backtracks``, ``max_strain_growth``).
 
     Returns
     -------

@@ -135,6 +135,7 @@ class SolverSpec:
     cell_substeps: int = 1
     cell_restarts: int = 0
     backtracks: int = 0
+    max_strain_growth: float = 0.0
     path_following: int = 0
 
 
@@ -457,6 +458,9 @@ def _solver(source, data) -> SolverSpec:
         cell_substeps=t.get("cell_substeps", "int", 1, "sub-steps", *_within(1, 64)),
         cell_restarts=t.get("cell_restarts", "int", 0, "restarts", *_within(0, 100)),
         backtracks=t.get("backtracks", "int", 0, "halvings", *_within(0, 10)),
+        max_strain_growth=t.get("max_strain_growth", "float", 0.0, "(of the predictor's)",
+                                check=lambda v: v == 0 or v >= 1,
+                                problem="must be 0 (off) or >= 1"),
         path_following=t.get("path_following", "int", 0, "controlled sub-steps",
                              *_within(0, 10000)),
     )

@@ -91,6 +91,8 @@ BAD = [
     ("[cells]", "[cells]\nfriction = 0.5", r"\[cells\] friction = 0.5: unknown key"),
     ("[cells]", "[cells]\nphi_deg = 95.0", r"phi_deg = 95 degrees: must lie in \[0, 90\)"),
     ("[cells]", "[cells]\ntol_eq = true", r"tol_eq = true .*must be a number"),
+    ("[solver]", "[solver]\nmax_strain_growth = 0.5",
+     r"\[solver\] max_strain_growth = 0.5 \(of the predictor's\): must be 0 \(off\) or >= 1"),
     ("[cells]", "[cells]\ntol_stall = 1e-9", r"\[cells\] tol_stall = 1e-09: must be at least tol_eq"),
     ("hex_ny = 4", "hex_ny = 3", r"hex_ny = 3 rows: must be an even number"),
     ('bonds = "initial"', 'bonds = "glued"', r"bonds = 'glued': must be one of"),

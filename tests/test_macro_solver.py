@@ -220,6 +220,56 @@ def test_backtracking_halves_an_overshooting_correction_instead_of_failing():
     assert not bad.converged and tight.failures == 1, (bad.message, tight.failures)
 
 
+class SoftThenBrittle(Overshooting):
+    """Overshooting's softening first correction, but the states end at a strain: a trial
+    whose step strain exceeds ``limit`` in any component fails."""
+
+    def __init__(self, n_gp, limit, **kw):
+        super().__init__(n_gp, np.zeros(3), np.inf, **kw)
+        self.limit = limit
+
+    def trial(self, E_step):
+        if np.abs(E_step).max() > self.limit:
+            self.failures += 1
+            raise MaterialFailure(f"no state beyond {self.limit:.3g}")
+        return super().trial(E_step)
+
+
+def test_a_strain_trust_region_shortens_an_overshooting_correction_before_it_fails():
+    """max_strain_growth: the 2.5-times-too-long correction of a softening tangent is
+    shortened before its trial, so that no Gauss-point strain exceeds g times the
+    predictor's largest. Where the material has no state beyond a strain that the
+    overshoot passes, the step then converges with no failed trial (backtracking needs
+    one) to the exact answer, and every trial stays within the radius; without it the
+    step fails; a radius that excludes the answer (g = 1 here) cannot converge and says so."""
+    mesh, loading = sheared_block()
+    K_SOFT = -5e3  # a softening cubic: the linear predictor falls short, the soft tangent
+    kw = dict(rtol=1e-10, utol=1e-10, max_iter=30)  # overshoots (0.092 against 0.073)
+    exact = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m), loading(1.0),
+                       **kw)
+    pred = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m), loading(1.0),
+                      max_iter=1)
+    e_peak, p_peak = np.abs(exact.strain).max(), np.abs(pred.strain).max()
+    over = pred.strain + 2.5 * (exact.strain - pred.strain)  # where the soft tangent lands
+    limit = 0.5 * (e_peak + np.abs(over).max())
+    assert e_peak < limit < np.abs(over).max()
+    growth = 0.5 * (e_peak + limit) / p_peak  # a radius between the answer and the limit
+    free = solve_step(mesh, m := SoftThenBrittle(mesh.n_gp, limit, k=K_SOFT),
+                      initial_state(mesh, m), loading(1.0), **kw)
+    assert not free.converged and "material failure" in free.message, free.message
+    mat = SoftThenBrittle(mesh.n_gp, limit, k=K_SOFT)
+    res = solve_step(mesh, mat, initial_state(mesh, mat), loading(1.0),
+                     max_strain_growth=growth, **kw)
+    assert res.converged and mat.failures == 0, (res.message, mat.failures)
+    err = np.abs(res.u - exact.u).max() / np.abs(exact.u).max()
+    assert err < 1e-8, f"trust-region Newton vs Newton: {err:.2e}"
+    assert max(np.abs(E).max() for E in mat.steps) <= growth * p_peak * (1 + 1e-12)
+    if e_peak > p_peak * (1 + 1e-6):
+        tight = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
+                           loading(1.0), max_strain_growth=1.0, **kw)
+        assert not tight.converged and "no convergence" in tight.message, tight.message
+
+
 def test_solve_step_reports_failure_without_raising():
     mesh, loading = sheared_block()
     material = Fragile(mesh.n_gp, limit=1e-6)
