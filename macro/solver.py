@@ -238,7 +238,9 @@ def solve_step(
         When > 0: a correction is scaled down (before its trial) to the longest one that
         keeps every component of every Gauss point's step strain ``E_step`` within this
         many times the largest component of the predictor's; 0 leaves corrections alone.
-        Near the solution corrections are small, so it does not slow convergence there.
+        Near the solution corrections are small, so it does not slow convergence there. An
+        iterate on the radius whose correction points out of it ends the step
+        (``converged=False``): it would repeat the same trial.
 
     Returns
     -------
@@ -316,7 +318,12 @@ def solve_step(
             msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
             return result(False, trial, reactions, ref, msg, iterations)
         if max_strain_growth > 0:
-            du_f = du_f * _trust_scale(quad, u - state.u, free, du_f, cap)
+            scale = _trust_scale(quad, u - state.u, free, du_f, cap)
+            if scale <= 0.0:  # at the radius and pushing out: the same trial again, forever
+                return result(False, trial, reactions, ref,
+                              "the Newton correction leaves the strain trust region "
+                              f"(max_strain_growth = {max_strain_growth:g}) at once", iterations)
+            du_f = du_f * scale
         u[free] += du_f
         du_last = du_f
         iterations += 1

@@ -267,7 +267,13 @@ def test_a_strain_trust_region_shortens_an_overshooting_correction_before_it_fai
     if e_peak > p_peak * (1 + 1e-6):
         tight = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
                            loading(1.0), max_strain_growth=1.0, **kw)
-        assert not tight.converged and "no convergence" in tight.message, tight.message
+        assert not tight.converged and ("no convergence" in tight.message
+                                        or "trust region" in tight.message), tight.message
+    # an iterate on the radius whose correction points out of it ends the step at once
+    stuck = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
+                       loading(1.0), max_strain_growth=1.0 + 1e-9, **kw)
+    assert not stuck.converged and "trust region" in stuck.message, stuck.message
+    assert stuck.iterations <= 3, stuck.iterations
 
 
 def test_solve_step_reports_failure_without_raising():
