@@ -318,7 +318,7 @@ def solve_step(
             msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
             return result(False, trial, reactions, ref, msg, iterations)
         if max_strain_growth > 0:
-            scale = _trust_scale(quad, u - state.u, free, du_f, cap)
+            scale = _trust_scale(quad, E_step, u, free, du_f, cap)
             if scale <= 0.0:  # at the radius and pushing out: the same trial again, forever
                 return result(False, trial, reactions, ref,
                               "the Newton correction leaves the strain trust region "
@@ -329,11 +329,11 @@ def solve_step(
         iterations += 1
 
 
-def _trust_scale(quad, du_step, free, du_f, cap) -> float:
-    """The largest s in [0, 1] with |E(du_step + s du_f)| <= cap in every component of every
-    Gauss point (E linear in u: componentwise e + s d within [-cap, cap])."""
-    e = gauss_strain(quad, du_step)
-    full = np.zeros_like(du_step)
+def _trust_scale(quad, e, u, free, du_f, cap) -> float:
+    """The largest s in [0, 1] with |e + E(s du_f)| <= cap in every component of every
+    Gauss point, ``e`` the iterate's step strain (E linear in u: componentwise e + s d
+    within [-cap, cap]); ``u`` only gives the shape of a full displacement vector."""
+    full = np.zeros_like(u)
     full[free] = du_f
     d = gauss_strain(quad, full)
     with np.errstate(divide="ignore", invalid="ignore"):
