@@ -355,6 +355,8 @@ def solve_path(
     on_floor: Callable[[], bool] | None = None,
     quad: Quadrature | None = None,
     follow: int = 0,
+    first_size: float | None = None,
+    on_progress: Callable[[float, State, float, int], None] | None = None,
     **newton,
 ) -> PathResult:
     """Run a sequence of load factors with automatic step bisection.
@@ -393,6 +395,15 @@ def solve_path(
         the load factor comes out (it may go back); displacement control resumes once the
         load factor is past the one that failed. It comes before ``on_floor``, which is
         then the last resort of a controlled step at its own floor. 0: off.
+    first_size : float, optional
+        Length of the first sub-step (default: the whole way to the first target): where a
+        run resumed mid-step left off (``on_progress``).
+    on_progress : callable, optional
+        ``on_progress(factor, state, size, bisections)`` after every committed sub-step
+        under displacement control that does not end its load step, with the committed
+        ``state``, the length of the next sub-step and the bisections of the load step so
+        far: everything needed to resume there (``start=factor, state=state,
+        first_size=size``, the same ``min_step``), e.g. for a checkpoint.
     **newton
         Passed to :func:`solve_step` (``thickness``, ``rtol``, ``atol``, ``utol``, ``uatol``,
         ``max_iter``, ``backtracks``, ``max_strain_growth``).
@@ -420,7 +431,9 @@ def solve_path(
         span = target - lam
         floor = abs(span) / 1024 if min_step is None else float(min_step)
         size = abs(span)  # the next sub-step's length; its sign is that of target - lam
-        followed = 0
+        if i == 0 and first_size is not None:
+            size = min(abs(float(first_size)), abs(span))
+        followed, cuts0 = 0, bisections
         while True:
             remaining = target - lam
             last = size >= abs(remaining)
@@ -438,6 +451,8 @@ def solve_path(
                     results.append(res)
                     break
                 size *= grow
+                if on_progress is not None:
+                    on_progress(lam, state, size, bisections - cuts0)
                 continue
             material.revert()
             at_floor = abs(dlam) / 2 < floor or span == 0

@@ -13,7 +13,7 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -326,9 +326,33 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         _write_histories(out, problem, hist)
         return last
 
-    def checkpoint(k, lam, state, hist):
+    last_write = [time.monotonic()]
+
+    def checkpoint(k, lam, state, hist, partial=None):
+        """The committed state after load step k, or (``partial``) inside load step k + 1."""
         save_checkpoint(ckpt_path, step=k, load_factor=lam, state=state,
-                        cells=material.state_dict(), history=hist.arrays(), meta=info)
+                        cells=material.state_dict(), history=hist.arrays(),
+                        meta=info if partial is None else dict(info, partial=partial))
+        last_write[0] = time.monotonic()
+
+    def mid_step(k, lam, target, hist, t0, c0, r0, subs, before):
+        """``on_progress`` of load step k (from ``lam`` to ``target``): a checkpoint of
+        the committed sub-step when ``checkpoint_minutes`` have passed since the last one."""
+        def on_progress(f, st, size, cuts):
+            if time.monotonic() - last_write[0] < 60.0 * rs.checkpoint_minutes:
+                return
+            partial = {"load_factor": float(f), "target": float(target), "size": float(size),
+                       "stage": int(getattr(material, "rescue_stage", -1)),
+                       "substeps": before["substeps"] + len(subs),
+                       "bisections": before["bisections"] + int(cuts),
+                       "iterations": before["iterations"] + sum(r.iterations for r in subs),
+                       "wall_s": before["wall_s"] + time.perf_counter() - t0,
+                       "cell_s": before["cell_s"] + material.stats.cell_s - c0,
+                       "rescues": before["rescues"] + material.stats.rescues - r0}
+            checkpoint(k - 1, lam, st, hist, partial)
+            status("running", k - 1, lam, f"in load step {k} at load factor {f:.6g} "
+                                           "(checkpointed)")
+        return on_progress
 
     def status(st, k, lam, msg=""):
         doc = dict(info, status=st, last_step=int(k), load_factor=float(lam), message=msg,
@@ -340,9 +364,11 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                    updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
         (out / "run.json").write_text(json.dumps(doc, indent=2) + "\n")
 
+    partial = None
     if resume:
         material.load_state(ck.cells)
         state, k0, lam = ck.state, ck.step, ck.load_factor
+        partial = ck.meta.get("partial")  # a load step checkpointed mid-way
         hist = History.from_arrays(ck.history)
         writer.restore(hist.written)
         _write_histories(out, problem, hist)
@@ -376,13 +402,27 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                 break
             k += 1
             t0 = time.perf_counter()
-            c0, r0 = material.stats.cell_s, material.stats.rescues
             subs = []
+            before = dict.fromkeys(("substeps", "bisections", "iterations", "wall_s", "cell_s",
+                                    "rescues"), 0)
+            start, first = lam, None
+            if partial is not None:  # resume inside load step k where the checkpoint was
+                if not np.isclose(partial["target"], target, rtol=1e-12, atol=0.0):
+                    raise ValueError(f"{ckpt_path}: the checkpoint is inside a load step to "
+                                     f"{partial['target']:.6g}, the scene's step {k} goes to "
+                                     f"{target:.6g}; run without --resume")
+                before = {key: partial[key] for key in before}
+                start, first = float(partial["load_factor"]), float(partial["size"])
+                material.escalate_to(int(partial["stage"]))
+                partial = None
+            c0, r0 = material.stats.cell_s, material.stats.rescues  # after the re-escalation
             try:
-                pr = advance(mesh, material, loading, state, lam, target, quad=quad,
+                pr = advance(mesh, material, loading, state, start, target, quad=quad,
                              max_bisections=sv.max_bisections, grow=sv.grow, step=k,
                              follow=sv.path_following, on_substep=lambda f, r: subs.append(r),
-                             **newton)
+                             origin=lam, first_size=first,
+                             on_progress=mid_step(k, lam, target, hist, t0, c0, r0, subs,
+                                                  before), **newton)
             except CoupledError as exc:
                 status("failed", k - 1, lam, str(exc))
                 return RunSummary("failed", done, k - 1, lam, str(exc), out)
@@ -390,6 +430,12 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
             rec = step_record(k, lam, subs, pr.bisections, material,
                               time.perf_counter() - t0, material.stats.cell_s - c0,
                               rescues=material.stats.rescues - r0)
+            rec = replace(rec, substeps=rec.substeps + before["substeps"],
+                          bisections=rec.bisections + before["bisections"],
+                          iterations=rec.iterations + before["iterations"],
+                          wall_s=rec.wall_s + before["wall_s"],
+                          cell_s=rec.cell_s + before["cell_s"],
+                          rescues=rec.rescues + before["rescues"])
             last = commit_outputs(k, lam, pr.results[-1], state, rec, hist)
             done += 1
             stop = stop_after is not None and done >= stop_after

@@ -320,6 +320,17 @@ class CellMaterial:
             return True
         return False
 
+    @property
+    def rescue_stage(self) -> int:
+        """The :meth:`escalate` stage in force: -1 none, 0 sub-steps, 1 restarts too."""
+        return self._stage
+
+    def escalate_to(self, stage: int) -> None:
+        """Escalate until :attr:`rescue_stage` is at least ``stage`` (a load step resumed
+        mid-way, in the rescue it had reached)."""
+        while self._stage < int(stage) and self.escalate():
+            pass
+
     def relax(self) -> None:
         """Undo :meth:`escalate` (no-op if not escalated)."""
         if self._settings is not None:
@@ -565,6 +576,7 @@ def equilibrate_initial(mesh, material, loading: Callable[[float], Loads], *,
 def advance(mesh, material, loading: Callable[[float], Loads], state: State, start: float,
             target: float, *, quad: Quadrature | None = None, max_bisections: int = 6,
             grow: float = 2.0, on_substep=None, step: int | None = None, follow: int = 0,
+            origin: float | None = None, first_size: float | None = None, on_progress=None,
             **newton):
     """One load step ``start -> target`` with automatic bisection (``macro.solve_path``).
 
@@ -583,6 +595,13 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
         Path following past a snap-back (``macro.solve_path``, :mod:`macro.control`): at
         the floor, up to this many sub-steps under indirect displacement control of the
         Gauss point that softened most, before the rescue. 0: off.
+    origin : float, optional
+        Load factor where the load step began (default ``start``): the floor is measured on
+        ``|target - origin|``, so a step resumed at ``start`` mid-way keeps its floor.
+    first_size, on_progress
+        Where to resume a load step and how to learn where to (``macro.solve_path``):
+        ``on_progress(load_factor, state, next_size, bisections)`` after every committed
+        sub-step short of ``target``.
     **newton
         ``rtol``, ``utol``, ``atol``, ``uatol``, ``max_iter``, ``thickness``.
 
@@ -600,13 +619,14 @@ def advance(mesh, material, loading: Callable[[float], Loads], state: State, sta
     """
     quad = quadrature(mesh) if quad is None else quad
     newton = with_force_floor(mesh, material, newton)
-    span = float(target) - float(start)
+    span = float(target) - float(start if origin is None else origin)
     floor = abs(span) / 2.0 ** int(max_bisections) if span != 0 else None
     try:
         return solve_path(mesh, material, loading, [float(target)], state=state,
                           start=float(start), min_step=floor, grow=grow, callback=on_substep,
                           on_floor=getattr(material, "escalate", None), quad=quad,
-                          follow=follow, **newton)
+                          follow=follow, first_size=first_size, on_progress=on_progress,
+                          **newton)
     except RuntimeError as exc:
         msg = str(exc)
         at = msg.find("failed at")

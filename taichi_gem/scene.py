@@ -65,6 +65,7 @@ class RunSpec:
     title: str = ""
     output_every: int = 1
     checkpoint_every: int = 1
+    checkpoint_minutes: float = 10.0
     gauss_output: bool = True
     figures: bool = True
     render_steps: tuple = ()
@@ -331,6 +332,7 @@ def _run(source, data) -> RunSpec:
         title=t.get("title", "str", ""),
         output_every=t.get("output_every", "int", 1, "load steps", *_pos),
         checkpoint_every=t.get("checkpoint_every", "int", 1, "load steps", *_pos),
+        checkpoint_minutes=t.get("checkpoint_minutes", "float", 10.0, "min", *_nonneg),
         gauss_output=t.get("gauss_output", "bool", True),
         figures=t.get("figures", "bool", True),
         render_steps=tuple(int(v) for v in t.get(

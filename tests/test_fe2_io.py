@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 import tomllib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -239,6 +240,61 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
         a, b = (full / name).read_text(), (part / name).read_text()
         assert a == b, f"{name} of the resumed run differs:\n{a}\n{b}"
     assert (part / "fields.pvd").read_text() == pvd
+
+
+class Killed(Exception):
+    """Stands for a kill of the run right after a checkpoint was written."""
+
+
+def test_a_run_killed_inside_a_load_step_resumes_from_its_last_substep(ti_runtime, tmp_path,
+                                                                      monkeypatch):
+    """With ``checkpoint_minutes = 0`` every committed sub-step is checkpointed; a run killed
+    after the first half of load step 3 resumes there (not at step 2) to the same result
+    as the run that was not killed: same CSV rows, same sub-step and iteration counts."""
+    import macro.solver as ms
+    import taichi_gem.checkpoint as cp
+    from taichi_gem.checkpoint import load_checkpoint
+    from taichi_gem.cmd_run import run_scene
+
+    real_step, real_save = ms.solve_step, cp.save_checkpoint
+    calls = []
+
+    def bisect_every_step(mesh, material, state, loads, **kw):
+        """Fail a sub-step longer than half a load step (each moves the top ~1.6e-4 mm)."""
+        res = real_step(mesh, material, state, loads, **kw)
+        calls.append(float(np.abs(res.attempt - state.u).max()))
+        return replace(res, converged=False) if calls[-1] > 1e-4 else res
+
+    monkeypatch.setattr(ms, "solve_step", bisect_every_step)
+    scene = load_scene(scene_file(tmp_path, TINY.replace('title = "tiny"', 'title = "tiny"\n'
+                                                         "checkpoint_minutes = 0.0")))
+    full = run_scene(scene, tmp_path / "full")
+    assert full.status == "finished", full
+    chead, conv = read_csv(tmp_path / "full" / "convergence.csv")
+    assert np.all(conv[1:, chead.index("substeps")] == 2), conv  # the forcing bites
+    assert np.all(conv[1:, chead.index("bisections")] == 1), conv
+
+    def kill_inside_step_3(path, **kw):
+        real_save(path, **kw)
+        if kw["meta"].get("partial") and kw["step"] == 2:
+            raise Killed
+
+    monkeypatch.setattr(cp, "save_checkpoint", kill_inside_step_3)
+    part = tmp_path / "part"
+    with pytest.raises(Killed):
+        run_scene(scene, part)
+    ck = load_checkpoint(part / "checkpoint.npz")
+    assert ck.step == 2 and ck.meta["partial"]["load_factor"] == pytest.approx(0.75), ck.meta
+    monkeypatch.setattr(cp, "save_checkpoint", real_save)
+    n_before = len(calls)
+    assert run_scene(scene, part, resume=True).status == "finished"
+    assert len(calls) - n_before == 1 + 3, "resumed at the second half of step 3"
+    for name in ("load_displacement.csv", "reactions.csv"):
+        a, b = (tmp_path / "full" / name).read_text(), (part / name).read_text()
+        assert a == b, f"{name} of the resumed run differs:\n{a}\n{b}"
+    _, conv_part = read_csv(part / "convergence.csv")
+    counts = [chead.index(c) for c in ("substeps", "bisections", "newton_iterations")]
+    assert np.array_equal(conv_part[:, counts], conv[:, counts]), (conv_part, conv)
 
 
 def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):

@@ -112,6 +112,12 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     assert got == [(8, 0), (8, 10)], got
     two.relax()
     assert two.batch.settings is own and two.stats.rescues == 2
+    # a load step resumed mid-way in the rescue it had reached (cmd_run, checkpoint_minutes)
+    two.escalate_to(1)
+    assert two.rescue_stage == 1 and two.batch.settings.max_restarts == 10
+    assert two.batch.settings.max_substeps == 8
+    two.relax()
+    assert two.rescue_stage == -1 and two.batch.settings is own
 
 
 def test_substep_strains_compose_to_the_step_exactly():
