@@ -312,11 +312,13 @@ class CellBatch:
         solver.update_contacts(self, mask.astype(bool))
         solver.compute_stress(self, mask.astype(bool))
 
-    def solve(self, dE, cells=None):
-        """Trial step: equilibrium under step strain dE (tensor (2,2) or (C,2,2))."""
+    def solve(self, dE, cells=None, give_up=None):
+        """Trial step: equilibrium under step strain dE (tensor (2,2) or (C,2,2));
+        ``give_up``: stop once more than that many cells have failed
+        (:func:`taichi_gem.solver.solve_step`)."""
         from taichi_gem import solver
 
-        return solver.solve_step(self, dE, cells)
+        return solver.solve_step(self, dE, cells, give_up)
 
     def tangent(self, cells=None) -> np.ndarray:
         """Consistent tangent (C, 3, 3) of the current (converged) trial state."""

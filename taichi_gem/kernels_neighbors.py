@@ -23,6 +23,7 @@ ERR_NOT_CONVERGED = 16  # equilibrium not reached in max_newton iterations
 ERR_KRYLOV = 32  # a tangent solve did not converge
 ERR_STALLED = 64  # equilibrium iteration stopped making progress
 ERR_LOOSE = 128  # accepted at tol_stall after a stall (not an error: a flag)
+ERR_ABANDONED = 256  # left unsolved: more cells of its trial had failed than it may lose (host)
 
 
 @ti.kernel

@@ -458,7 +458,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
                       b.rebuilds - rebuilds0, fire)
 
 
-def solve_step(batch, dE, mask=None) -> StepReport:
+def solve_step(batch, dE, mask=None, give_up: int | None = None) -> StepReport:
     """Set the step strain dE ((C,2,2) or (2,2), tensor components) and equilibrate.
 
     A cell that stalls (Newton and the relaxation fallback both stuck, ERR_STALLED) is
@@ -479,6 +479,13 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     once). With sub-steps on, the restarts run only in sub-steps at the floor size: a
     restart keeps the breaks of an overshooting trial, sub-steps follow the path. A cell
     at zero step strain has nothing to cut: it gets its restarts at once.
+
+    ``give_up`` (None: never) is how many cells the caller can lose: once more than that
+    many have failed for good, the cells still sub-stepping are **abandoned**
+    (``ERR_NOT_CONVERGED | ERR_ABANDONED``, their kept path as before this solve). A
+    caller that fails the whole trial on that many failures (``CellMaterial.trial``)
+    loses nothing, and a doomed trial stops early; a trial within the allowance is
+    solved exactly as without it.
     """
     b = batch
     m = b.mask(mask).astype(bool)
@@ -493,7 +500,9 @@ def solve_step(batch, dE, mask=None) -> StepReport:
     todo = (kept | (whole & ~rep.converged & cut)) & ~still
     todo &= (rep.error & kn_.ERR_NONFINITE) == 0
     if todo.any():
-        part = _substep_cells(b, dE, todo)
+        if give_up is not None:  # the failures already final count against the allowance
+            give_up = int(give_up) - int(np.count_nonzero(m & ~rep.converged & ~todo))
+        part = _substep_cells(b, dE, todo, give_up)
         _merge(rep, part, todo)
         rep.substeps[todo] = part.substeps[todo]
     return rep
@@ -576,7 +585,7 @@ def _restart_stalled(batch, m, rep: StepReport, restarts=True) -> StepReport:
     return rep
 
 
-def _substep_cells(batch, dE, m) -> StepReport:
+def _substep_cells(batch, dE, m, give_up: int | None = None) -> StepReport:
     """The masked cells from their committed state along their step strain in sub-steps.
 
     Each cell goes its own way along the step, as fractions t of it: a kept path
@@ -594,14 +603,15 @@ def _substep_cells(batch, dE, m) -> StepReport:
     sub-step, as with committed steps). The trial state is the last sub-step's: stress
     and tangent (w.r.t. a further strain of the current cell matrix, the same to first
     order in dE) are those of the end of the step. ``substeps`` counts each cell's
-    sub-steps on the path it kept.
+    sub-steps on the path it kept. With ``give_up`` (see :func:`solve_step`), when more
+    than that many cells have failed at the floor the others still going are abandoned.
     """
     b = batch
     b._restore_cells(m)
     b.set_active(m)
     kst.zero_trial(b.d_cell, b.active, b.du, b.serial)  # the whole step's du is no guess for a part
     if _worth_compacting(b, m):
-        return _in_compact_batch(b, dE, m)
+        return _in_compact_batch(b, dE, m, give_up)
     C, st = b.C, b.settings
     floor = 1.0 / st.max_substeps
     rep = _empty_report(C)
@@ -612,6 +622,7 @@ def _substep_cells(batch, dE, m) -> StepReport:
     h = np.full(C, 0.5)  # next sub-step size where no plan is left
     wins = np.zeros(C, dtype=np.int64)  # successes in a row at this size
     go = m.copy()
+    lost_for_good, abandoned = 0, np.zeros(C, dtype=bool)
     while go.any():
         target = t.copy()
         for c in np.flatnonzero(go):
@@ -649,8 +660,15 @@ def _substep_cells(batch, dE, m) -> StepReport:
             b.set_active(again)
             kst.zero_trial(b.d_cell, b.active, b.du, b.serial)
         go = on | again
+        lost_for_good += int(np.count_nonzero(out))
+        if give_up is not None and lost_for_good > give_up and go.any():
+            abandoned = go.copy()  # the trial is lost anyway: stop the rest
+            rep.converged[go] = False
+            rep.error[go] |= kn_.ERR_NOT_CONVERGED | kn_.ERR_ABANDONED
+            break
     for c in cells:  # a failed cell keeps the part it got through: no whole-step retry
-        b.cell_path[c] = path[c]
+        if not abandoned[c]:
+            b.cell_path[c] = path[c]
         rep.substeps[c] = max(len(path[c]), 1)
     return rep
 
@@ -662,7 +680,7 @@ def _worth_compacting(batch, m) -> bool:
     return frac > 0 and batch.C > 1 and int(batch.nd_np[m].sum()) <= frac * batch.n
 
 
-def _in_compact_batch(batch, dE, m) -> StepReport:
+def _in_compact_batch(batch, dE, m, give_up: int | None = None) -> StepReport:
     """:func:`_substep_cells` of the masked cells, run in a batch of only them
     (:mod:`taichi_gem.compact`: the same bits, without the other cells' loops and launches);
     the report is mapped back to the big batch's cells."""
@@ -670,7 +688,7 @@ def _in_compact_batch(batch, dE, m) -> StepReport:
 
     cells = np.flatnonzero(m)
     sub = compact.extract(batch, cells)
-    part = _substep_cells(sub, np.asarray(dE)[cells], np.ones(sub.C, dtype=bool))
+    part = _substep_cells(sub, np.asarray(dE)[cells], np.ones(sub.C, dtype=bool), give_up)
     compact.write_back(batch, sub, cells)
     rep = _empty_report(batch.C)
     for name in ("converged", "residual", "error", "substeps") + _COUNTS:

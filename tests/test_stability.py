@@ -500,3 +500,34 @@ def test_float32_on_a_long_path_tracks_float64(tmp_path):
     err = np.max([np.abs(a[k] - b[k]) for k in ("S11", "S22", "S12")], axis=0) / scale
     assert np.all(np.isfinite(err)) and err.max() < 5e-3, f"float32 off float64 by {err.max():.2e}"
     assert err[-10:].max() < 2 * err[:31].max() + 1e-4, f"float32 error drifts: {err}"
+
+
+def test_a_trial_past_its_allowance_of_failed_cells_abandons_the_rest(ti_runtime):
+    """solve(..., give_up=n): once more than n cells have failed for good, the cells still
+    sub-stepping are abandoned (not converged, ERR_ABANDONED, their kept path untouched),
+    so a trial its caller will throw away stops early; within the allowance the solve is
+    the one without it, bit for bit. Two cells (max_newton 10, 4 sub-steps at most): A
+    needs three sub-steps of its step, B fails at the floor while A is still going."""
+    from taichi_gem.kernels_neighbors import ERR_ABANDONED
+
+    P = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
+    shape = np.array([[-1.0, 0.3], [0.3, -0.5]])
+    dE = np.stack([3e-3 * shape, 1e-2 * shape])
+    b = _batch([jammed_hex(4, 4, seed=3)] * 2, P, SolverSettings(tol_eq=1e-10))
+    b.solve(np.zeros((2, 2)))
+    b.commit()
+    b.settings = SolverSettings(tol_eq=1e-10, max_newton=10, max_relax=0, tol_stall=1e-10,
+                                max_substeps=4)
+    free = b.solve(dE)
+    assert list(free.converged) == [True, False] and free.substeps[0] == 3, free
+    S, path = b.stress().copy(), {c: list(p) for c, p in b.cell_path.items()}
+    b.revert()
+    within = b.solve(dE, give_up=1)
+    assert np.array_equal(b.stress(), S) and b.cell_path == path
+    assert np.array_equal(within.iterations, free.iterations)
+    b.revert()
+    doomed = b.solve(dE, give_up=0)
+    assert not doomed.converged.any() and doomed.error[0] & ERR_ABANDONED, doomed
+    assert not doomed.error[1] & ERR_ABANDONED, "B failed on its own"
+    assert doomed.iterations[0] < free.iterations[0], (doomed.iterations, free.iterations)
+    assert 0 not in b.cell_path and b.cell_path[1] == path[1], b.cell_path
