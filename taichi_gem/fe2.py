@@ -418,11 +418,15 @@ class CellMaterial:
 
     # ----------------------------------------------------------------- helpers
     def _failure_message(self, rep, E_step, show: int = 4) -> str:
-        bad = np.flatnonzero(~rep.converged)
+        left = (rep.error & ERR_ABANDONED) != 0  # not failed: left unsolved (give_up)
+        bad = np.flatnonzero(~rep.converged & ~left)
         parts = [f"{gauss_label(int(c))}: residual {rep.residual[c]:.3g} after "
                  f"{int(rep.iterations[c])} iterations, bits {_bits(int(rep.error[c]))}"
                  for c in bad[:show]]
         more = f"; and {bad.size - show} more" if bad.size > show else ""
+        n_left = int(np.count_nonzero(left & ~rep.converged))
+        if n_left:
+            more += f" ({n_left} more abandoned unsolved)"
         return (f"cells at {bad.size} of {self.n_gp} Gauss points did not reach equilibrium "
                 f"(|E_step| up to {np.abs(E_step).max():.3g}): " + "; ".join(parts) + more)
 

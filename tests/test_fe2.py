@@ -381,3 +381,22 @@ def test_a_failed_cell_gets_the_linearisation_of_its_last_converged_trial(ti_run
     with pytest.raises(MaterialFailure, match="did not reach equilibrium"):
         off.trial(dE)
     assert mat.stats.stand_ins == 2
+
+
+def test_a_failure_message_names_the_failed_cells_not_the_abandoned_ones():
+    """Cells abandoned unsolved (ERR_ABANDONED, a trial past its allowance) are counted
+    apart: the message names the cells that failed on their own."""
+    from types import SimpleNamespace
+
+    from taichi_gem.fe2 import CellMaterial
+    from taichi_gem.kernels_neighbors import ERR_ABANDONED, ERR_NOT_CONVERGED, ERR_STALLED
+
+    rep = SimpleNamespace(converged=np.array([True, False, False, False]),
+                          residual=np.array([1e-9, 2e-9, 0.5, 3e-9]),
+                          iterations=np.array([10, 20, 300, 30]),
+                          error=np.array([0, ERR_NOT_CONVERGED | ERR_ABANDONED,
+                                          ERR_NOT_CONVERGED | ERR_STALLED,
+                                          ERR_NOT_CONVERGED | ERR_ABANDONED]))
+    msg = CellMaterial._failure_message(SimpleNamespace(n_gp=4), rep, np.full((4, 3), 1e-3))
+    assert msg.startswith("cells at 1 of 4 Gauss points did not reach equilibrium"), msg
+    assert "gp 2" in msg and "gp 1 " not in msg and "(2 more abandoned unsolved)" in msg, msg
