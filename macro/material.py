@@ -12,10 +12,6 @@ at most one trial state:
 - ``revert()`` discards the trial state (the committed state is untouched).
 - ``trial`` raises :class:`MaterialFailure` when it cannot produce a state (e.g. a granular
   cell did not reach equilibrium); the solver treats that as a failed step and bisects.
-- optionally, an attribute ``stand_ins`` (int): the number of points whose last trial
-  stress is a stand-in rather than a state (e.g. a cell without equilibrium replaced by
-  the linearisation of its last converged trial). The solver may go on iterating from
-  such a trial but never accepts it as converged (:func:`macro.solver.solve_step`).
 
 Units and signs: strain Voigt ``[E11, E22, gamma12]`` (engineering shear), stress
 ``[S11, S22, S12]`` in MPa, tension-positive; tangent ``C = dSigma/dE`` (n_gp, 3, 3) MPa in

@@ -20,11 +20,7 @@ committed tangent instead (a modified-Newton iteration: slower, but it goes on).
 that correction (up to ``backtracks`` times) before it counts. With ``max_strain_growth =
 g > 0`` a correction is shortened, before it is tried, so that no Gauss-point strain
 increment of the step exceeds g times the largest of the predictor's (a trust region: a
-softening tangent's correction can be many times too long). A material whose trial
-reports ``stand_ins > 0`` (points without a state, given a stand-in stress:
-:class:`taichi_gem.fe2.CellMaterial` with ``max_stand_ins``) is iterated on but never
-accepted: where the iteration would converge, it takes up to ``STAND_IN_RETRIES`` more
-iterations for the stand-ins to become states, then ends the step. A
+softening tangent's correction can be many times too long). A
 :class:`~macro.material.MaterialFailure`, a singular committed tangent too, a non-finite
 value or ``max_iter`` iterations end the step with
 ``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
@@ -44,11 +40,6 @@ from macro.elements import Quadrature, gauss_strain, quadrature
 from macro.material import MaterialFailure, MaterialPoint
 
 __all__ = ["State", "StepResult", "PathResult", "initial_state", "solve_step", "solve_path"]
-
-# Iterations a step may take past convergence of the residual while the material still
-# reports stand-ins (``material.stand_ins``): each re-solves those points at a slightly
-# different strain; past this, the step fails and is cut.
-STAND_IN_RETRIES = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -279,7 +270,7 @@ def solve_step(
     if du_f is None:
         return result(False, state, np.zeros_like(f_ext), ref, "singular committed tangent", 0)
     u[free] += du_f
-    iterations, modified, halved, retried = 1, 0, 0, 0
+    iterations, modified, halved = 1, 0, 0
     du_last = None  # the correction that led to u (None for the predictor)
     trial = state  # the last trial the material produced (returned if a later one fails)
     while True:
@@ -318,16 +309,7 @@ def solve_step(
             return result(False, trial, reactions, ref,
                           "singular tangent (the committed one too)", iterations)
         scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
-        stand_ins = int(getattr(material, "stand_ins", 0))
-        done = res <= rtol * ref and np.linalg.norm(du_f) <= max(utol * scale, uatol)
-        if done and stand_ins:  # a balance of stand-ins is not a solution
-            if retried >= STAND_IN_RETRIES:
-                return result(False, trial, reactions, ref,
-                              f"converged but for {stand_ins} Gauss points without a state "
-                              f"(stand-ins) after {retried} more iterations: "
-                              f"{getattr(material, 'stand_in_message', '')}", iterations)
-            retried, done = retried + 1, False
-        if done:
+        if res <= rtol * ref and np.linalg.norm(du_f) <= max(utol * scale, uatol):
             msg = f"converged in {iterations} iterations"
             if modified:
                 msg += f" ({modified} with the committed tangent: the trial one was singular)"

@@ -103,8 +103,7 @@ def build_problem(scene) -> Problem:
     material = make_cells(_packing(cs), mesh.n_gp, params, settings, bonds=cs.bonds,
                           bond_spread=cs.bond_spread, seed=cs.seed,
                           rescue_restarts=scene.solver.rescue_restarts,
-                          rescue_substeps=scene.solver.rescue_substeps,
-                          max_stand_ins=scene.solver.stand_in_cells)
+                          rescue_substeps=scene.solver.rescue_substeps)
     sigma0 = material.stress0.mean(axis=0)
 
     def loading(lam: float):
@@ -362,7 +361,6 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                    tangent_fallbacks=int(material.stats.tangent_fallbacks),
                    tangent_direct=int(material.stats.tangent_direct),
                    substepped_cells=int(material.stats.substepped_cells),
-                   stand_in_cells=int(material.stats.stand_ins),
                    updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
         (out / "run.json").write_text(json.dumps(doc, indent=2) + "\n")
 

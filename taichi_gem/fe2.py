@@ -117,9 +117,6 @@ class CellStats:
     substepped_cells : int
         Cell solves (summed over trials) that cut their step strain into sub-steps
         (``SolverSettings.max_substeps``) after failing at the whole step.
-    stand_ins : int
-        Failed cell solves (summed over trials) given a stand-in stress instead of failing
-        the trial (:attr:`CellMaterial.max_stand_ins`).
     """
 
     trials: int = 0
@@ -134,7 +131,6 @@ class CellStats:
     loose_cells: int = 0
     rescues: int = 0
     substepped_cells: int = 0
-    stand_ins: int = 0
 
     @property
     def cell_s(self) -> float:
@@ -166,15 +162,6 @@ class CellMaterial:
     rescue_substeps : int
         Cell sub-steps (``SolverSettings.max_substeps``) that :meth:`escalate` grants
         (1: none). With both at their "none" the rescue is off.
-    max_stand_ins : int
-        A trial in which at most this many cells fail does not raise: each failed cell is
-        given a **stand-in**, the linearisation ``Sigma_r + C_r (E - E_r)`` of its last
-        converged trial of the sub-step (``E_r, Sigma_r, C_r``; at first its committed state,
-        ``E_r = 0``), and :attr:`stand_ins` says how many, so that the macro Newton goes on
-        but accepts no such trial (:func:`macro.solver.solve_step`). Only the last iterate
-        of a step must be a state of every cell; in the band of the full biaxial run a
-        different cell fails in almost every iterate. 0 (default): off, every failure
-        raises. Never before the first commit (no committed tangent yet).
 
     Attributes
     ----------
@@ -188,9 +175,6 @@ class CellMaterial:
         fallback of a cell whose tangent solve fails in a trial.
     last_report : StepReport or None
         The cell report of the last trial.
-    stand_ins : int
-        Cells of the last trial given a stand-in stress (0: the trial is a state of every
-        cell); ``stand_in_message`` names them.
     stats : CellStats
 
     Raises
@@ -200,14 +184,11 @@ class CellMaterial:
     """
 
     def __init__(self, batch, *, prepare: bool = True, rescue_restarts: int = 10,
-                 rescue_substeps: int = 8, max_stand_ins: int = 0):
+                 rescue_substeps: int = 8):
         self.batch = batch
         self.n_gp = int(batch.C)
         self.rescue_restarts = int(rescue_restarts)
         self.rescue_substeps = int(rescue_substeps)
-        self.max_stand_ins = int(max_stand_ins)
-        self.stand_ins, self.stand_in_message = 0, ""
-        self._ref = None  # (E_r, Sigma_r, C_r) of each cell's last converged trial
         self._settings = None  # the batch's own settings while escalated
         self._stage = -1  # the rescue stage in force (escalate)
         self.stats = CellStats()
@@ -259,18 +240,14 @@ class CellMaterial:
         b = self.batch
         self.stats.trials += 1
         t0 = time.perf_counter()
-        allowed = self.max_stand_ins if self.committed_tangent is not None else 0
-        rep = b.solve(voigt_to_tensor(E_step), give_up=allowed)  # past it, the trial fails
+        rep = b.solve(voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
         t1 = time.perf_counter()
         self.stats.solve_s += t1 - t0
         self.last_report = rep
         self.stats.max_iterations = int(np.max(rep.iterations, initial=0))
         if rep.substeps is not None:
             self.stats.substepped_cells += int(np.count_nonzero(rep.substeps > 1))
-        self.stand_ins, self.stand_in_message = 0, ""
-        failed_cells = ~np.asarray(rep.converged, dtype=bool)
-        n_failed = int(np.count_nonzero(failed_cells))
-        if n_failed > allowed:
+        if not rep.all_converged:
             self.stats.failures += 1
             self.stats.last_failure = self._failure_message(rep, E_step)
             raise MaterialFailure(self.stats.last_failure)
@@ -281,7 +258,7 @@ class CellMaterial:
             self.stats.tangent_warnings += 1
         self.stats.tangent_direct += int(np.count_nonzero(b.tangent_direct))
         failed = (~(b.tangent_relres <= TANGENT_FALLBACK_RELRES)
-                  | ~np.isfinite(tangent).all((1, 2))) & ~failed_cells
+                  | ~np.isfinite(tangent).all((1, 2)))
         if failed.any() and self.committed_tangent is not None:
             # a condensation solve that did not converge (float32, a near-mechanism) can
             # return anything, up to 1e16 (measured): a quasi-Newton iteration with the
@@ -289,7 +266,6 @@ class CellMaterial:
             tangent = np.where(failed[:, None, None], self.committed_tangent, tangent)
             self.stats.tangent_fallbacks += int(np.count_nonzero(failed))
         self.stats.loose_cells += int(np.count_nonzero(rep.error & ERR_LOOSE))
-        stress, tangent = self._stand_in(E_step, stress, tangent, failed_cells, rep)
         if not (np.all(np.isfinite(stress)) and np.all(np.isfinite(tangent))):
             bad = ~np.isfinite(stress).all(1) | ~np.isfinite(tangent).all((1, 2))
             gp = int(np.flatnonzero(bad)[0])
@@ -299,40 +275,8 @@ class CellMaterial:
         self._trial_stress, self._trial_tangent = stress, tangent
         return stress, tangent
 
-    def _stand_in(self, E_step, stress, tangent, failed, rep):
-        """Replace the failed cells' stress and tangent by their stand-ins; keep the
-        converged cells' trial as their new reference (see ``max_stand_ins``)."""
-        if self.max_stand_ins <= 0 or self.committed_tangent is None:
-            return stress, tangent  # off (then no cell failed here)
-        if self._ref is None:
-            self._ref = (np.zeros((self.n_gp, 3)), self.committed_stress.copy(),
-                         self.committed_tangent.copy())
-        E_r, S_r, C_r = self._ref
-        ok = ~failed
-        E_r[ok], S_r[ok], C_r[ok] = E_step[ok], stress[ok], tangent[ok]
-        if not failed.any():
-            return stress, tangent
-        stress, tangent = stress.copy(), tangent.copy()
-        d = E_step[failed] - E_r[failed]
-        stress[failed] = S_r[failed] + np.einsum("gij,gj->gi", C_r[failed], d)
-        tangent[failed] = C_r[failed]
-        self.stand_ins = int(np.count_nonzero(failed))
-        self.stand_in_message = self._failure_message(rep, E_step)
-        self.stats.stand_ins += self.stand_ins
-        return stress, tangent
-
     def commit(self) -> None:
-        """Commit every cell's last trial (records broken bonds).
-
-        Raises
-        ------
-        RuntimeError
-            If the last trial holds stand-ins (it is not a state of those cells).
-        """
-        if self.stand_ins:
-            raise RuntimeError(f"commit of a trial with {self.stand_ins} stand-in cells: "
-                               f"{self.stand_in_message}")
-        self._ref = None
+        """Commit every cell's last trial (records broken bonds)."""
         self.batch.commit()
         if self._trial_stress is not None:
             self.committed_stress = self._trial_stress
@@ -342,7 +286,6 @@ class CellMaterial:
     def revert(self) -> None:
         """Discard every cell's trial."""
         self.batch.revert()
-        self._ref, self.stand_ins, self.stand_in_message = None, 0, ""
         self._trial_stress = self._trial_tangent = None
 
     # ----------------------------------------------------------------- rescue
@@ -433,8 +376,7 @@ class CellMaterial:
 
 def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
                bond_spread: float = 0.0, seed: int = 0,
-               rescue_restarts: int = 10, rescue_substeps: int = 8,
-               max_stand_ins: int = 0) -> CellMaterial:
+               rescue_restarts: int = 10, rescue_substeps: int = 8) -> CellMaterial:
     """Build the batch of one cell per Gauss point and prepare it (equilibrate, bond).
 
     Parameters
@@ -454,9 +396,9 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
         Random strength factors uniform in ``[1 - s, 1 + s]`` per contact (0: all equal).
     seed : int
         Seed of those factors.
-    rescue_restarts, rescue_substeps, max_stand_ins : int
+    rescue_restarts, rescue_substeps : int
         :attr:`CellMaterial.rescue_restarts`, ``rescue_substeps`` (granted at the bisection
-        floor), ``max_stand_ins``.
+        floor).
 
     Returns
     -------
@@ -476,7 +418,7 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
         raise ValueError("bonds requested but the bond strengths cn_MPa and ct_MPa are both 0")
     batch = CellBatch(list(packings), params, settings, bonds=want_bonds or None)
     material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts,
-                            rescue_substeps=rescue_substeps, max_stand_ins=max_stand_ins)
+                            rescue_substeps=rescue_substeps)
     if want_bonds:
         factors = None
         if bond_spread > 0:
@@ -485,7 +427,7 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
         batch.bond_initial_contacts(factors=factors,
                                     zero_at_bonding=(bonds == "initial_stress_free"))
         material = CellMaterial(batch, prepare=True, rescue_restarts=rescue_restarts,
-                                rescue_substeps=rescue_substeps, max_stand_ins=max_stand_ins)
+                                rescue_substeps=rescue_substeps)
     return material
 
 

@@ -138,7 +138,6 @@ class SolverSpec:
     backtracks: int = 0
     max_strain_growth: float = 0.0
     path_following: int = 0
-    stand_in_cells: int = 0
 
 
 @dataclass(frozen=True)
@@ -466,7 +465,6 @@ def _solver(source, data) -> SolverSpec:
                                 problem="must be 0 (off) or >= 1"),
         path_following=t.get("path_following", "int", 0, "controlled sub-steps",
                              *_within(0, 10000)),
-        stand_in_cells=t.get("stand_in_cells", "int", 0, "cells per trial", *_nonneg),
     )
     t.done()
     return spec

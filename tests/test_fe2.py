@@ -340,49 +340,6 @@ def test_a_failed_cell_tangent_falls_back_to_its_committed_one(ti_runtime):
     assert mat.stats.tangent_fallbacks == 1 and np.all(np.isfinite(s2))
 
 
-def test_a_failed_cell_gets_the_linearisation_of_its_last_converged_trial(ti_runtime):
-    """max_stand_ins: a cell that does not reach equilibrium (here: one Newton iteration
-    allowed) gets the stand-in Sigma_r + C_r (E - E_r) of its last converged trial of the
-    sub-step (first its committed state), the trial reports it (stand_ins) and cannot be
-    committed; more failures than allowed, or none allowed, raise as before."""
-    from macro import MaterialFailure
-
-    mat = cells(jammed_hex(4, 4, seed=3), 2, max_stand_ins=1)
-    E = np.array([[-1e-4, -2e-4, 5e-5], [-2e-4, -1e-4, 0.0]])
-    mat.trial(E)
-    mat.commit()
-    S, C = mat.committed_stress.copy(), mat.committed_tangent.copy()
-    own = mat.batch.settings
-    starved = dataclasses.replace(own, max_newton=1, max_relax=0, tol_stall=own.tol_eq)
-    dE = np.array([[0.0, 0.0, 0.0], [-2e-4, -1e-4, 1e-4]])
-    mat.batch.settings = starved
-    s, t = mat.trial(dE)
-    assert mat.stand_ins == 1 and not mat.last_report.converged[1], mat.last_report
-    assert relative(s[1], S[1] + C[1] @ dE[1]) < 1e-14 and np.array_equal(t[1], C[1])
-    assert relative(s[0], S[0]) < 1e-9, "the converged cell keeps its own stress"
-    with pytest.raises(RuntimeError, match="stand-in"):
-        mat.commit()
-    mat.revert()
-    mat.batch.settings = own
-    sa, ta = mat.trial(0.5 * dE)  # converged: the cell's new reference
-    assert mat.stand_ins == 0
-    mat.batch.settings = starved
-    sb, tb = mat.trial(dE)
-    assert mat.stand_ins == 1
-    assert relative(sb[1], sa[1] + ta[1] @ (0.5 * dE[1])) < 1e-14
-    assert not np.allclose(sb[1], s[1], rtol=1e-6), "the reference must move"
-    with pytest.raises(MaterialFailure, match="2 of 2 Gauss points"):
-        mat.trial(np.array([[1e-4, -1e-4, 0.0], [-2e-4, -1e-4, 1e-4]]))
-    mat.revert()
-    off = cells(jammed_hex(4, 4, seed=3), 2)
-    off.trial(E)
-    off.commit()
-    off.batch.settings = starved
-    with pytest.raises(MaterialFailure, match="did not reach equilibrium"):
-        off.trial(dE)
-    assert mat.stats.stand_ins == 2
-
-
 def test_a_failure_message_names_the_failed_cells_not_the_abandoned_ones():
     """Cells abandoned unsolved (ERR_ABANDONED, a trial past its allowance) are counted
     apart: the message names the cells that failed on their own."""

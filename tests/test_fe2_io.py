@@ -109,7 +109,6 @@ BAD = [
     ("[solver]", "[solver]\ncell_restarts = -1", r"cell_restarts = -1 restarts: must lie in"),
     ("[solver]", "[solver]\nrescue_substeps = 65", r"rescue_substeps = 65 sub-steps: must lie"),
     ("[solver]", "[solver]\nbacktracks = 11", r"backtracks = 11 halvings: must lie in \[0, 10\]"),
-    ("[solver]", "[solver]\nstand_in_cells = -1", r"stand_in_cells = -1 cells per trial: must be >= 0"),
     ("[solver]", "[solver]\npath_following = -1",
      r"path_following = -1 controlled sub-steps: must lie in"),
     ("[cells]", "[cells]\npcg_rtol = 1.5", r"pcg_rtol = 1.5 .*must lie in \(0, 1\)"),
@@ -301,12 +300,11 @@ def test_a_run_killed_inside_a_load_step_resumes_from_its_last_substep(ti_runtim
 def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     from taichi_gem.cmd_run import build_problem
 
-    text = TINY.replace("[solver]", "[solver]\nrescue_restarts = 3\nstand_in_cells = 4").replace(
+    text = TINY.replace("[solver]", "[solver]\nrescue_restarts = 3").replace(
         'bonds = "initial"', 'bonds = "initial"\npcg_rtol = 0.1\ntangent_rtol = 1e-5\n'
         'tol_stall = 0.02\ntangent_lu = true')
     mat = build_problem(load_scene(scene_file(tmp_path, text))).material
     assert mat.rescue_restarts == 3 and mat.batch.settings.pcg_rtol == 0.1
-    assert mat.max_stand_ins == 4
     assert mat.batch.settings.tangent_rtol == 1e-5
     assert mat.batch.settings.tol_stall == 0.02 and mat.batch.settings.tangent_lu
     assert mat.batch.settings.max_restarts == 0, "restarts stay off until the rescue"

@@ -276,67 +276,6 @@ def test_a_strain_trust_region_shortens_an_overshooting_correction_before_it_fai
     assert stuck.iterations <= 3, stuck.iterations
 
 
-class SoftThenStandIn(Overshooting):
-    """SoftThenBrittle, but beyond ``limit`` a point gets a stand-in instead of failing the
-    trial: the linearisation of its last trial within the limit (as CellMaterial with
-    max_stand_ins), counted in ``stand_ins``. ``always`` gives point 0 a stand-in in every
-    trial (a point that never finds a state)."""
-
-    def __init__(self, n_gp, limit, always=False, **kw):
-        super().__init__(n_gp, np.zeros(3), np.inf, **kw)
-        self.limit, self.always, self.stand_ins, self.used = limit, always, 0, 0
-        self.ref = None
-
-    def trial(self, E_step):
-        if self.ref is None:  # the committed state: E_r = 0
-            self.ref = (np.zeros_like(E_step), *Cubic.trial(self, np.zeros_like(E_step)))
-        stress, tangent = super().trial(E_step)
-        bad = np.abs(E_step).max(axis=1) > self.limit
-        bad[0] |= self.always
-        E_r, S_r, C_r = (a.copy() for a in self.ref)
-        ok = ~bad
-        E_r[ok], S_r[ok], C_r[ok] = E_step[ok], stress[ok], tangent[ok]
-        stress, tangent = stress.copy(), tangent.copy()
-        stress[bad] = S_r[bad] + np.einsum("gij,gj->gi", C_r[bad], E_step[bad] - E_r[bad])
-        tangent[bad] = C_r[bad]
-        self.ref, self.stand_ins = (E_r, S_r, C_r), int(bad.sum())
-        self.used += self.stand_ins
-        return stress, tangent
-
-
-def test_stand_ins_carry_the_newton_past_an_iterate_without_states_but_are_never_accepted():
-    """The trust-region test's brittle material: its overshooting iterate has no state
-    at some points. With stand-ins there (material.stand_ins > 0) the Newton iteration
-    goes on instead of failing and converges to the exact answer, at an iterate where
-    every point has a state; a point that never has one ends the step unconverged, named
-    as stand-ins, after STAND_IN_RETRIES iterations past the balance of the residual."""
-    from macro.solver import STAND_IN_RETRIES
-
-    mesh, loading = sheared_block()
-    K_SOFT = -5e3
-    kw = dict(rtol=1e-10, utol=1e-10, max_iter=30)
-    exact = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
-                       loading(1.0), **kw)
-    pred = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
-                      loading(1.0), max_iter=1)
-    over = pred.strain + 2.5 * (exact.strain - pred.strain)
-    limit = 0.5 * (np.abs(exact.strain).max() + np.abs(over).max())
-    brittle = solve_step(mesh, m := SoftThenBrittle(mesh.n_gp, limit, k=K_SOFT),
-                         initial_state(mesh, m), loading(1.0), **kw)
-    assert not brittle.converged and "material failure" in brittle.message
-    mat = SoftThenStandIn(mesh.n_gp, limit, k=K_SOFT)
-    res = solve_step(mesh, mat, initial_state(mesh, mat), loading(1.0), **kw)
-    assert res.converged and mat.used > 0 and mat.stand_ins == 0, (res.message, mat.used)
-    err = np.abs(res.u - exact.u).max() / np.abs(exact.u).max()
-    assert err < 1e-8, f"Newton through stand-ins vs Newton: {err:.2e}"
-    never = SoftThenStandIn(mesh.n_gp, np.inf, always=True, k=K_SOFT)
-    bad = solve_step(mesh, never, initial_state(mesh, never), loading(1.0), **kw)
-    assert not bad.converged and "stand-ins" in bad.message, bad.message
-    balanced = [i for i, r in enumerate(bad.residual_history) if r <= 1e-10 * bad.reference]
-    assert balanced and bad.iterations == balanced[0] + 1 + STAND_IN_RETRIES, (
-        bad.iterations, bad.residual_history)
-
-
 def test_solve_step_reports_failure_without_raising():
     mesh, loading = sheared_block()
     material = Fragile(mesh.n_gp, limit=1e-6)
