@@ -201,6 +201,23 @@ def _write_histories(out: Path, problem, hist: History) -> None:
 
 
 # --------------------------------------------------------------------------- the run
+def _trial_log(path: Path, append: bool):
+    """A writer of ``trials.csv`` (``load_step`` + :data:`taichi_gem.fe2.TRIAL_COLUMNS`, one
+    row per cell trial, flushed at once: a log of the work, kept across --resume)."""
+    from taichi_gem.fe2 import TRIAL_COLUMNS
+
+    if not (append and path.is_file()):
+        path.write_text(",".join(("load_step",) + TRIAL_COLUMNS) + "\n")
+
+    def write(step: int, rec: dict) -> None:
+        vals = [str(step)] + [f"{rec[c]:.6g}" if isinstance(rec[c], float) else str(rec[c])
+                              for c in TRIAL_COLUMNS]
+        with open(path, "a") as fh:
+            fh.write(",".join(vals) + "\n")
+
+    return write
+
+
 def _load_set(scene) -> str | None:
     """The node set whose reaction is the run's load parameter: ``[path] unload``, else the
     first set with a non-zero prescribed displacement (None: load control only)."""
@@ -327,6 +344,9 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         return last
 
     last_write = [time.monotonic()]
+    in_step = [ck.step + 1 if resume else 0]  # the load step the trials belong to
+    trials = _trial_log(out / "trials.csv", append=resume)
+    material.trial_log = lambda rec: trials(in_step[0], rec)
 
     def checkpoint(k, lam, state, hist, partial=None):
         """The committed state after load step k, or (``partial``) inside load step k + 1."""
@@ -401,6 +421,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
             if target is None:
                 break
             k += 1
+            in_step[0] = k
             t0 = time.perf_counter()
             subs = []
             before = dict.fromkeys(("substeps", "bisections", "iterations", "wall_s", "cell_s",

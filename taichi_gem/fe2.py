@@ -138,6 +138,14 @@ class CellStats:
         return self.solve_s + self.tangent_s
 
 
+# One record per CellMaterial.trial (``trials.csv`` of a run): its number, wall time (s),
+# largest step-strain component, whether it gave a state of every cell, the cells that
+# failed on their own, were abandoned unsolved, cut their step into sub-steps or were
+# accepted loose, the largest cell iteration count, and the first failed Gauss point (-1).
+TRIAL_COLUMNS = ("trial", "wall_s", "max_step_strain", "ok", "failed_cells",
+                 "abandoned_cells", "substepped_cells", "loose_cells", "max_cell_iterations",
+                 "first_failed_gp")
+
 # A cell tangent whose condensation solves end above this relative residual is not used
 # (CellMaterial.trial falls back to the committed one). Below it the tangent is still a
 # good Newton matrix even if it missed tangent_rtol (ERR_KRYLOV, e.g. relres 1e-6), and
@@ -175,6 +183,9 @@ class CellMaterial:
         fallback of a cell whose tangent solve fails in a trial.
     last_report : StepReport or None
         The cell report of the last trial.
+    trial_log : callable or None
+        ``trial_log(record)`` after every :meth:`trial`, the record a dict of
+        :data:`TRIAL_COLUMNS` (None: no log).
     stats : CellStats
 
     Raises
@@ -194,6 +205,7 @@ class CellMaterial:
         self.stats = CellStats()
         self.last_report = None
         self._trial_stress: np.ndarray | None = None
+        self.trial_log = None  # callable(record) after every trial (see trial)
         self._trial_tangent: np.ndarray | None = None
         self.committed_tangent: np.ndarray | None = None
         if prepare:
@@ -211,6 +223,35 @@ class CellMaterial:
 
     # ----------------------------------------------------------------- protocol
     def trial(self, E_step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Re-solve every cell from its committed state under the step strain ``E_step``
+        (:meth:`_trial`), and hand a :data:`TRIAL_COLUMNS` record of it to
+        :attr:`trial_log` if set (``taichi-gem run`` writes them to ``trials.csv``)."""
+        t0 = time.perf_counter()
+        try:
+            out = self._trial(E_step)
+        except MaterialFailure:
+            self._log_trial(E_step, t0, ok=False)
+            raise
+        self._log_trial(E_step, t0, ok=True)
+        return out
+
+    def _log_trial(self, E_step, t0, ok: bool) -> None:
+        if self.trial_log is None or self.last_report is None:
+            return
+        rep = self.last_report
+        left = (rep.error & ERR_ABANDONED) != 0
+        failed = np.flatnonzero(~rep.converged & ~left)
+        subs = rep.substeps if rep.substeps is not None else np.ones(self.n_gp)
+        self.trial_log({
+            "trial": self.stats.trials, "wall_s": time.perf_counter() - t0,
+            "max_step_strain": float(np.abs(E_step).max(initial=0.0)), "ok": int(ok),
+            "failed_cells": int(failed.size), "abandoned_cells": int(np.count_nonzero(left)),
+            "substepped_cells": int(np.count_nonzero(subs > 1)),
+            "loose_cells": int(np.count_nonzero(rep.error & ERR_LOOSE)),
+            "max_cell_iterations": int(np.max(rep.iterations, initial=0)),
+            "first_failed_gp": int(failed[0]) if failed.size else -1})
+
+    def _trial(self, E_step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Re-solve every cell from its committed state under the step strain ``E_step``.
 
         Parameters

@@ -240,6 +240,13 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
         a, b = (full / name).read_text(), (part / name).read_text()
         assert a == b, f"{name} of the resumed run differs:\n{a}\n{b}"
     assert (part / "fields.pvd").read_text() == pvd
+    # the trial log: one row per cell trial, kept across --resume (wall times aside)
+    thead, trials = read_csv(full / "trials.csv")
+    assert thead[:3] == ["load_step", "trial", "wall_s"] and trials.shape[0] >= 4, trials
+    assert set(trials[:, 0].astype(int)) == {0, 1, 2, 3, 4} and np.all(trials[:, 4] == 1)
+    _, trials_part = read_csv(part / "trials.csv")
+    same = [i for i, c in enumerate(thead) if c not in ("trial", "wall_s")]
+    assert np.array_equal(trials_part[:, same], trials[:, same]), (trials_part, trials)
 
 
 class Killed(Exception):
