@@ -41,6 +41,12 @@ from macro.material import MaterialFailure, MaterialPoint
 
 __all__ = ["State", "StepResult", "PathResult", "initial_state", "solve_step", "solve_path"]
 
+# A trust-region scale below this leaves the iterate where it is (to a thousandth of the
+# correction): it sits on the radius with the correction pointing out, and a rounding-level
+# room (seen: 15 repeats of one trial, scales of ~1e-6, in the full biaxial's step 17)
+# would repeat the same trial until max_iter. The step ends instead.
+TRUST_PINNED = 1e-3
+
 
 @dataclass(frozen=True, eq=False)
 class State:
@@ -239,8 +245,9 @@ def solve_step(
         keeps every component of every Gauss point's step strain ``E_step`` within this
         many times the largest component of the predictor's; 0 leaves corrections alone.
         Near the solution corrections are small, so it does not slow convergence there. An
-        iterate on the radius whose correction points out of it ends the step
-        (``converged=False``): it would repeat the same trial.
+        iterate on the radius whose correction points out of it (a scale below
+        ``TRUST_PINNED``) ends the step (``converged=False``): it would repeat the same
+        trial.
 
     Returns
     -------
@@ -319,7 +326,7 @@ def solve_step(
             return result(False, trial, reactions, ref, msg, iterations)
         if max_strain_growth > 0:
             scale = _trust_scale(quad, E_step, u, free, du_f, cap)
-            if scale <= 0.0:  # at the radius and pushing out: the same trial again, forever
+            if scale < TRUST_PINNED:  # on the radius and pushing out: the same trial again
                 return result(False, trial, reactions, ref,
                               "the Newton correction leaves the strain trust region "
                               f"(max_strain_growth = {max_strain_growth:g}) at once", iterations)
