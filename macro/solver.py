@@ -43,7 +43,7 @@ __all__ = ["State", "StepResult", "PathResult", "initial_state", "solve_step", "
 
 # A trust-region scale below this leaves the iterate where it is (to a thousandth of the
 # correction): it sits on the radius with the correction pointing out, and a rounding-level
-# room (seen: 15 repeats of one trial, scales of ~1e-6, in the full biaxial's step 17)
+# room (seen: ten repeats of one trial, scales of ~1e-6, in the full biaxial's step 17)
 # would repeat the same trial until max_iter. The step ends instead.
 TRUST_PINNED = 1e-3
 

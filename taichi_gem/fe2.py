@@ -76,6 +76,13 @@ def _bits(err: int) -> str:
     return "|".join(names) if names else "none"
 
 
+def _failed_and_abandoned(rep) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the cells of a report that failed on their own, and the (C,) mask of
+    those abandoned unsolved (``ERR_ABANDONED``: a trial past its allowance, give_up)."""
+    left = ~rep.converged & ((rep.error & ERR_ABANDONED) != 0)
+    return np.flatnonzero(~rep.converged & ~left), left
+
+
 def gauss_label(gp: int) -> str:
     """``'gp 5 (element 1, point 1)'`` for Gauss point ``4*e + g``."""
     return f"gp {gp} (element {gp // 4}, point {gp % 4})"
@@ -239,8 +246,7 @@ class CellMaterial:
         if self.trial_log is None or self.last_report is None:
             return
         rep = self.last_report
-        left = (rep.error & ERR_ABANDONED) != 0
-        failed = np.flatnonzero(~rep.converged & ~left)
+        failed, left = _failed_and_abandoned(rep)
         subs = rep.substeps if rep.substeps is not None else np.ones(self.n_gp)
         self.trial_log({
             "trial": self.stats.trials, "wall_s": time.perf_counter() - t0,
@@ -402,13 +408,12 @@ class CellMaterial:
 
     # ----------------------------------------------------------------- helpers
     def _failure_message(self, rep, E_step, show: int = 4) -> str:
-        left = (rep.error & ERR_ABANDONED) != 0  # not failed: left unsolved (give_up)
-        bad = np.flatnonzero(~rep.converged & ~left)
+        bad, left = _failed_and_abandoned(rep)
         parts = [f"{gauss_label(int(c))}: residual {rep.residual[c]:.3g} after "
                  f"{int(rep.iterations[c])} iterations, bits {_bits(int(rep.error[c]))}"
                  for c in bad[:show]]
         more = f"; and {bad.size - show} more" if bad.size > show else ""
-        n_left = int(np.count_nonzero(left & ~rep.converged))
+        n_left = int(np.count_nonzero(left))
         if n_left:
             more += f" ({n_left} more abandoned unsolved)"
         return (f"cells at {bad.size} of {self.n_gp} Gauss points did not reach equilibrium "
