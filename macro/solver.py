@@ -19,8 +19,10 @@ committed tangent instead (a modified-Newton iteration: slower, but it goes on).
 ``backtracks > 0`` a :class:`~macro.material.MaterialFailure` at a corrected iterate halves
 that correction (up to ``backtracks`` times) before it counts. With ``max_strain_growth =
 g > 0`` a correction is shortened, before it is tried, so that no Gauss-point strain
-increment of the step exceeds g times the largest of the predictor's (a trust region: a
-softening tangent's correction can be many times too long). A
+increment of the step exceeds a radius, first g times the largest of the predictor's (a trust
+region: a softening tangent's correction can be many times too long); the radius widens
+while iterates on it have a state and the corrections point out, and stops widening at the
+first failed trial beyond it. A
 :class:`~macro.material.MaterialFailure`, a singular committed tangent too, a non-finite
 value or ``max_iter`` iterations end the step with
 ``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
@@ -46,6 +48,13 @@ __all__ = ["State", "StepResult", "PathResult", "initial_state", "solve_step", "
 # room (seen: ten repeats of one trial, scales of ~1e-6, in the full biaxial's step 17)
 # would repeat the same trial until max_iter. The step ends instead.
 TRUST_PINNED = 1e-3
+# An iterate on the strain trust region's radius, where every Gauss point had a state, whose
+# correction points out of it widens the radius by this factor (the standard expansion of a
+# trust region whose step was accepted on its boundary): the answer of a localising step can
+# lie beyond any fixed multiple of the predictor's strain (the full biaxial's step 17 failed
+# at its bisection floor on a fixed radius of 2x). A failed trial beyond the radius (see
+# ``backtracks``) fixes the radius at the halved iterate for the rest of the step.
+TRUST_GROWTH = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,9 +254,11 @@ def solve_step(
         keeps every component of every Gauss point's step strain ``E_step`` within this
         many times the largest component of the predictor's; 0 leaves corrections alone.
         Near the solution corrections are small, so it does not slow convergence there. An
-        iterate on the radius whose correction points out of it (a scale below
-        ``TRUST_PINNED``) ends the step (``converged=False``): it would repeat the same
-        trial.
+        iterate on the radius whose correction points out of it widens the radius by
+        ``TRUST_GROWTH`` (once per iteration), until a trial beyond the radius fails (a
+        :class:`~macro.material.MaterialFailure` halved away by ``backtracks``): from then
+        on the radius stays at the halved iterate, and an iterate on it whose correction
+        points out (a scale below ``TRUST_PINNED``) ends the step (``converged=False``).
 
     Returns
     -------
@@ -293,10 +304,13 @@ def solve_step(
             u[free] -= du_last
             halved += 1
             continue
+        if halved and max_strain_growth > 0:  # a failed trial beyond: the radius stays here
+            cap, may_grow = min(cap, float(np.abs(E_step).max())), False
         halved = 0
         if du_last is None and max_strain_growth > 0:  # the predictor's trial: the radius
             peak = float(np.abs(E_step).max())
             cap = max_strain_growth * peak if peak > 0 else np.inf
+            may_grow = True
         trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
         f_int = assemble_internal_force(quad, trial.stress, thickness)
         R = f_int - f_ext
@@ -326,6 +340,9 @@ def solve_step(
             return result(False, trial, reactions, ref, msg, iterations)
         if max_strain_growth > 0:
             scale = _trust_scale(quad, E_step, u, free, du_f, cap)
+            if scale < 1 and may_grow and np.abs(E_step).max() >= (1 - 1e-9) * cap:
+                cap *= TRUST_GROWTH  # on the radius, the material fine there, pushing out
+                scale = _trust_scale(quad, E_step, u, free, du_f, cap)
             if scale < TRUST_PINNED:  # on the radius and pushing out: the same trial again
                 return result(False, trial, reactions, ref,
                               "the Newton correction leaves the strain trust region "

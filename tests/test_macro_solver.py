@@ -241,7 +241,9 @@ def test_a_strain_trust_region_shortens_an_overshooting_correction_before_it_fai
     predictor's largest. Where the material has no state beyond a strain that the
     overshoot passes, the step then converges with no failed trial (backtracking needs
     one) to the exact answer, and every trial stays within the radius; without it the
-    step fails; a radius that excludes the answer (g = 1 here) cannot converge and says so."""
+    step fails. A radius that excludes the answer (g = 1 here) widens on its iterates and
+    converges; where the material has no state at the answer, the first failed trial beyond
+    the radius stops the widening and the step ends there, saying so."""
     mesh, loading = sheared_block()
     K_SOFT = -5e3  # a softening cubic: the linear predictor falls short, the soft tangent
     kw = dict(rtol=1e-10, utol=1e-10, max_iter=30)  # overshoots (0.092 against 0.073)
@@ -264,16 +266,24 @@ def test_a_strain_trust_region_shortens_an_overshooting_correction_before_it_fai
     err = np.abs(res.u - exact.u).max() / np.abs(exact.u).max()
     assert err < 1e-8, f"trust-region Newton vs Newton: {err:.2e}"
     assert max(np.abs(E).max() for E in mat.steps) <= growth * p_peak * (1 + 1e-12)
-    if e_peak > p_peak * (1 + 1e-6):
-        tight = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
-                           loading(1.0), max_strain_growth=1.0, **kw)
-        assert not tight.converged and ("no convergence" in tight.message
-                                        or "trust region" in tight.message), tight.message
-    # an iterate on the radius whose correction points out of it ends the step at once
-    stuck = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
-                       loading(1.0), max_strain_growth=1.0 + 1e-9, **kw)
+    # a radius that excludes the answer (g = 1: the predictor already on it) widens while
+    # the iterates on it have a state, and reaches the answer
+    assert e_peak > 1.05 * p_peak, (e_peak, p_peak)
+    for g in (1.0, 1.0 + 1e-9):
+        wide = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
+                          loading(1.0), max_strain_growth=g, **kw)
+        assert wide.converged, (g, wide.message)
+        err = np.abs(wide.u - exact.u).max() / np.abs(exact.u).max()
+        assert err < 1e-8, f"g = {g}: widened trust region vs Newton: {err:.2e}"
+    # no state at the answer: a failed trial beyond the radius stops the widening, and the
+    # step ends on the radius it has (not after max_iter trials)
+    low = 0.5 * (p_peak + e_peak)
+    mat = SoftThenBrittle(mesh.n_gp, low, k=K_SOFT)
+    stuck = solve_step(mesh, mat, initial_state(mesh, mat), loading(1.0),
+                       max_strain_growth=1.0, backtracks=2, **kw)
     assert not stuck.converged and "trust region" in stuck.message, stuck.message
-    assert stuck.iterations <= 3, stuck.iterations
+    assert stuck.iterations <= 6 and 1 <= mat.failures <= 2, (stuck.iterations, mat.failures)
+    assert np.abs(stuck.strain).max() <= low
 
     # pinned by rounding: a tiny positive room (scale 1e-6) ends it just the same
     import macro.solver as ms
