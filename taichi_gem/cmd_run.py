@@ -344,15 +344,17 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         return last
 
     last_write = [time.monotonic()]
+    carried = [None]  # carry_substep: the first sub-step of the next load step (load factor)
     in_step = [ck.step + 1 if resume else 0]  # the load step the trials belong to
     trials = _trial_log(out / "trials.csv", append=resume)
     material.trial_log = lambda rec: trials(in_step[0], rec)
 
     def checkpoint(k, lam, state, hist, partial=None):
         """The committed state after load step k, or (``partial``) inside load step k + 1."""
+        meta = dict(info) if carried[0] is None else dict(info, carry=carried[0])
         save_checkpoint(ckpt_path, step=k, load_factor=lam, state=state,
                         cells=material.state_dict(), history=hist.arrays(),
-                        meta=info if partial is None else dict(info, partial=partial))
+                        meta=meta if partial is None else dict(meta, partial=partial))
         last_write[0] = time.monotonic()
 
     def mid_step(k, lam, target, hist, t0, c0, r0, subs, before):
@@ -389,6 +391,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         material.load_state(ck.cells)
         state, k0, lam = ck.state, ck.step, ck.load_factor
         partial = ck.meta.get("partial")  # a load step checkpointed mid-way
+        carried[0] = ck.meta.get("carry") if sv.carry_substep else None
         hist = History.from_arrays(ck.history)
         writer.restore(hist.written)
         _write_histories(out, problem, hist)
@@ -426,7 +429,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
             subs = []
             before = dict.fromkeys(("substeps", "bisections", "iterations", "wall_s", "cell_s",
                                     "rescues"), 0)
-            start, first = lam, None
+            start, first = lam, carried[0]
             if partial is not None:  # resume inside load step k where the checkpoint was
                 if not np.isclose(partial["target"], target, rtol=1e-12, atol=0.0):
                     raise ValueError(f"{ckpt_path}: the checkpoint is inside a load step to "
@@ -448,6 +451,9 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                 status("failed", k - 1, lam, str(exc))
                 return RunSummary("failed", done, k - 1, lam, str(exc), out)
             state, lam = pr.state, target
+            if sv.carry_substep:  # twice the last sub-step, as inside a load step
+                ends = [start] + [r.load_factor for r in pr.substeps]
+                carried[0] = sv.grow * abs(ends[-1] - ends[-2])
             rec = step_record(k, lam, subs, pr.bisections, material,
                               time.perf_counter() - t0, material.stats.cell_s - c0,
                               rescues=material.stats.rescues - r0)

@@ -138,6 +138,7 @@ class SolverSpec:
     backtracks: int = 0
     max_strain_growth: float = 0.0
     path_following: int = 0
+    carry_substep: bool = False
 
 
 @dataclass(frozen=True)
@@ -465,6 +466,7 @@ def _solver(source, data) -> SolverSpec:
                                 problem="must be 0 (off) or >= 1"),
         path_following=t.get("path_following", "int", 0, "controlled sub-steps",
                              *_within(0, 10000)),
+        carry_substep=t.get("carry_substep", "bool", False),
     )
     t.done()
     return spec

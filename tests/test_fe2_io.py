@@ -109,6 +109,7 @@ BAD = [
     ("[solver]", "[solver]\ncell_restarts = -1", r"cell_restarts = -1 restarts: must lie in"),
     ("[solver]", "[solver]\nrescue_substeps = 65", r"rescue_substeps = 65 sub-steps: must lie"),
     ("[solver]", "[solver]\nbacktracks = 11", r"backtracks = 11 halvings: must lie in \[0, 10\]"),
+    ("[solver]", "[solver]\ncarry_substep = 2", r"\[solver\] carry_substep = 2.*true or false"),
     ("[solver]", "[solver]\npath_following = -1",
      r"path_following = -1 controlled sub-steps: must lie in"),
     ("[cells]", "[cells]\npcg_rtol = 1.5", r"pcg_rtol = 1.5 .*must lie in \(0, 1\)"),
@@ -302,6 +303,53 @@ def test_a_run_killed_inside_a_load_step_resumes_from_its_last_substep(ti_runtim
     _, conv_part = read_csv(part / "convergence.csv")
     counts = [chead.index(c) for c in ("substeps", "bisections", "newton_iterations")]
     assert np.array_equal(conv_part[:, counts], conv[:, counts]), (conv_part, conv)
+
+
+def test_carry_substep_starts_a_load_step_at_twice_the_last_substep(ti_runtime, tmp_path,
+                                                                    monkeypatch):
+    """``[solver] carry_substep``: where every sub-step longer than a quarter of a load step
+    fails, each load step after the first starts at half a step (twice its predecessor's
+    last quarter) instead of the whole step: one failed trial fewer per load step, the
+    same converged sub-steps, so the same CSV rows. A run stopped after step 2 resumes with
+    the carried size from its checkpoint (the same trials as the run that was not)."""
+    import macro.solver as ms
+    from taichi_gem.cmd_run import run_scene
+
+    real_step = ms.solve_step
+    calls = []
+
+    def fail_beyond_a_quarter(mesh, material, state, loads, **kw):
+        """Fail a sub-step longer than a quarter load step (each moves the top ~1.6e-4 mm)."""
+        res = real_step(mesh, material, state, loads, **kw)
+        calls.append(float(np.abs(res.attempt - state.u).max()))
+        return replace(res, converged=False) if calls[-1] > 0.6e-4 else res
+
+    monkeypatch.setattr(ms, "solve_step", fail_beyond_a_quarter)
+    runs = {}
+    for name, text in (("off", TINY), ("on", TINY.replace("[solver]",
+                                                          "[solver]\ncarry_substep = true"))):
+        del calls[:]
+        assert run_scene(load_scene(scene_file(tmp_path, text, f"{name}.toml")),
+                         tmp_path / name).status == "finished"
+        head, conv = read_csv(tmp_path / name / "convergence.csv")
+        runs[name] = (len(calls), conv[1:, head.index("substeps")],
+                      conv[1:, head.index("bisections")])
+    assert np.all(runs["off"][1] == 4) and np.all(runs["off"][2] == 4), runs  # the forcing bites
+    assert np.array_equal(runs["on"][1], runs["off"][1]), runs
+    assert list(runs["on"][2]) == [4, 3, 3, 3], runs
+    assert runs["on"][0] == runs["off"][0] - 3, runs
+    for name in ("load_displacement.csv", "reactions.csv"):
+        a, b = (tmp_path / "off" / name).read_text(), (tmp_path / "on" / name).read_text()
+        assert a == b, f"{name} with carry_substep differs:\n{a}\n{b}"
+
+    scene = load_scene(tmp_path / "on.toml")
+    del calls[:]
+    assert run_scene(scene, tmp_path / "part", stop_after=2).status == "stopped"
+    assert run_scene(scene, tmp_path / "part", resume=True).status == "finished"
+    assert len(calls) == runs["on"][0], "the resumed run starts step 3 at the carried size"
+    a, b = (tmp_path / "on" / "load_displacement.csv").read_text(), \
+        (tmp_path / "part" / "load_displacement.csv").read_text()
+    assert a == b
 
 
 def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
