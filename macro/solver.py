@@ -291,6 +291,7 @@ def solve_step(
     iterations, modified, halved = 1, 0, 0
     du_last = None  # the correction that led to u (None for the predictor)
     trial = state  # the last trial the material produced (returned if a later one fails)
+    cap, may_grow = np.inf, True  # the strain trust region (set at the predictor's trial)
     while True:
         E_step = gauss_strain(quad, u - state.u)
         try:
