@@ -248,3 +248,99 @@ def bicg_kt_second(
                 active[c] = 0
             elif rho == 0.0 or omega == 0.0:
                 active[c] = 0  # breakdown
+
+
+# ----------------------------------------------------------------------------------
+# The whole BiCGSTAB solve of a cell in one pass of one thread: the same arithmetic as
+# bicg_init + bicg_kt_first + bicg_kt_second, in the same order, but a cell's iterations
+# run back to back, so its Jacobian blocks and vectors (~150 kB for 200 disks) stay in
+# the core's cache for all of them, instead of every iteration streaming the whole
+# batch's (~50 MB at 512 cells) from memory twice. No host polls. CPU only: on a GPU one
+# thread per cell would leave the device idle (krylov.bicgstab picks the form).
+
+
+@ti.kernel
+def bicg_kt_cells(
+    d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
+    rtol: float, maxit: int, st: ti.types.ndarray(),
+    Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
+    e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
+    b: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
+    rhat: ti.types.ndarray(), p: ti.types.ndarray(), phat: ti.types.ndarray(),
+    v: ti.types.ndarray(), s: ti.types.ndarray(), z: ti.types.ndarray(), t: ti.types.ndarray(),
+    conv: ti.types.ndarray(), iters: ti.types.ndarray(), serial: ti.template(),
+):
+    """Per active cell: x = 0, then right-preconditioned BiCGSTAB on (K_T + (reg + shift)
+    kn I) x = b until |r| <= rtol |b| (conv = 1), a breakdown (rhat . v, rho or omega
+    zero) or ``maxit`` iterations; st[c] = (rho, rho_prev, alpha, omega, |b|, relres),
+    iters[c] the iterations; the cell's active flag is cleared."""
+    ti.loop_config(serialize=serial)
+    for c in range(d0.shape[0]):
+        if active[c] != 0:
+            lo, hi = d0[c], d0[c] + nd[c]
+            bb = 0.0
+            for i in range(lo, hi):
+                bi = b[i]
+                x[i] = ti.Vector([0.0, 0.0, 0.0])
+                r[i] = bi
+                rhat[i] = bi
+                p[i] = ti.Vector([0.0, 0.0, 0.0])
+                v[i] = ti.Vector([0.0, 0.0, 0.0])
+                bb += bi.dot(bi)
+            rho, rho_prev, alpha, omega, bn, relres = bb, 1.0, 1.0, 1.0, ti.sqrt(bb), 0.0
+            ok, go, its = 0, 1, 0
+            if bb == 0.0:
+                ok, go = 1, 0
+            while go != 0 and its < maxit:
+                beta = _div(rho, rho_prev) * _div(alpha, omega)
+                for i in range(lo, hi):
+                    pi = r[i] + beta * (p[i] - omega * v[i])
+                    p[i] = pi
+                    phat[i] = Minv[i] @ pi
+                for i in range(lo, hi):
+                    v[i] = _kt_row(i, c, kn, reg, shift, e_cnt, e_j, kt_J, phat)
+                rv = 0.0
+                for i in range(lo, hi):
+                    rv += rhat[i].dot(v[i])
+                alpha = _div(rho, rv)
+                ss = 0.0
+                for i in range(lo, hi):
+                    si = r[i] - alpha * v[i]
+                    s[i] = si
+                    x[i] += alpha * phat[i]
+                    ss += si.dot(si)
+                relres = ti.sqrt(ss) / bn
+                its += 1
+                if relres <= rtol:
+                    ok, go = 1, 0
+                elif rv == 0.0:
+                    go = 0  # breakdown
+                if go != 0:
+                    for i in range(lo, hi):
+                        z[i] = Minv[i] @ s[i]
+                    for i in range(lo, hi):
+                        t[i] = _kt_row(i, c, kn, reg, shift, e_cnt, e_j, kt_J, z)
+                    tt = 0.0
+                    ts = 0.0
+                    for i in range(lo, hi):
+                        tt += t[i].dot(t[i])
+                        ts += t[i].dot(s[i])
+                    omega = _div(ts, tt)
+                    rr = 0.0
+                    rho_new = 0.0
+                    for i in range(lo, hi):
+                        x[i] += omega * z[i]
+                        ri = s[i] - omega * t[i]
+                        r[i] = ri
+                        rr += ri.dot(ri)
+                        rho_new += rhat[i].dot(ri)
+                    relres = ti.sqrt(rr) / bn
+                    rho_prev, rho = rho, rho_new
+                    if relres <= rtol:
+                        ok, go = 1, 0
+                    elif rho == 0.0 or omega == 0.0:
+                        go = 0  # breakdown
+            st[c] = ti.Vector([rho, rho_prev, alpha, omega, bn, relres])
+            iters[c] = its
+            conv[c] = ok
+            active[c] = 0

@@ -86,6 +86,44 @@ def test_pcg_increment_equals_direct_solve(ti_runtime):
     assert np.abs(K @ xd.ravel() - rhs.ravel()).max() < 1e-9 * np.abs(rhs).max()
 
 
+def test_the_two_bicgstab_forms_give_the_same_bits(ti_runtime, monkeypatch):
+    """krylov.BICG_FORM: the whole-cell form (each cell's iterations in one thread, the
+    CPU default) and the batch-wide form (two launches per iteration, for GPUs) do the
+    same arithmetic in the same order: the same x, relres, iterations and converged flags
+    for a masked batch of different cells, also when the iterations run out (maxit 3; the
+    shipped cell's affine trial also stagnates over 500), and the same stress, counts and
+    tangent after a sheared step."""
+    from taichi_gem import krylov, solver
+    from taichi_gem.generate import default_packing_path
+    from taichi_gem.packing import read_packing
+
+    cells = [read_packing(default_packing_path()), jammed_hex(6, 6, seed=3),
+             jammed_hex(8, 6, seed=8)]
+    out = {}
+    for form in ("disks", "cells"):
+        monkeypatch.setattr(krylov, "BICG_FORM", form)
+        b = equilibrated(cells, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0))
+        mask = np.array([True, False, True])
+        solver.set_step(b, 1e-4 * U11 + 2e-4 * U12, mask)
+        solver.update_contacts(b, mask)
+        solver.prepare_operators(b, mask)
+        op = krylov.StiffnessOperator(b, "KT", b.settings.reg)
+        runs = []
+        for maxit in (3, 500):
+            kr = krylov.bicgstab(b, op, b.res, b.work["x"], mask, 1e-12, maxit)
+            runs.append((kr.iterations, kr.relres, kr.converged, b.work["x"].to_numpy()))
+        solver.set_step(b, np.zeros((2, 2)), np.ones(3, bool))
+        rep = b.solve(-1e-3 * U22 + 1e-3 * U12)
+        out[form] = runs, (rep.iterations, rep.krylov_iterations, b.stress_voigt(),
+                           b.contact_counts(), b.tangent())
+    short, full = out["disks"][0]
+    assert not short[2].any() and full[2][2] and full[1][2] <= 1e-12, full
+    assert np.all(short[0][mask] == 3) and np.all(short[0][~mask] == 0), short[0]
+    for a, c in zip([*out["disks"][0], out["disks"][1]], [*out["cells"][0], out["cells"][1]]):
+        for x, y in zip(a, c):
+            assert np.array_equal(x, y), (x, y)
+
+
 def test_tangent_matches_finite_differences_on_a_prestressed_cell(ti_runtime):
     b = equilibrated([jammed_hex(6, 6, seed=1)])
     S = b.stress_voigt()[0]
