@@ -164,12 +164,18 @@ class PathResult:
         Number of step halvings.
     state : State
         The final committed state.
+    next_size : float or None
+        The length (load factor) the next sub-step would have had, had the last load step
+        gone on: its last sub-step's length times ``grow``, or the planned length where
+        that sub-step was shortened to the remainder of the step (e.g. to start the next
+        load step there).
     """
 
     results: tuple
     substeps: tuple
     bisections: int
     state: State
+    next_size: float | None = None
 
 
 def initial_state(mesh, material: MaterialPoint, quad: Quadrature | None = None) -> State:
@@ -452,6 +458,7 @@ def solve_path(
     load_at = loading.scaled if isinstance(loading, Loads) else loading
     state = initial_state(mesh, material, quad) if state is None else state
     lam, results, substeps, bisections = float(start), [], [], 0
+    next_size = None
     for i, target in enumerate(map(float, factors)):
         span = target - lam
         floor = abs(span) / 1024 if min_step is None else float(min_step)
@@ -474,6 +481,7 @@ def solve_path(
                     callback(lam, res)
                 if last:
                     results.append(res)
+                    next_size = size * grow if abs(dlam) >= size else size
                     break
                 size *= grow
                 if on_progress is not None:
@@ -506,4 +514,4 @@ def solve_path(
                     f"{res.message}"
                 )
             size = abs(dlam) / 2  # half the step that failed (it may have been the remainder)
-    return PathResult(tuple(results), tuple(substeps), bisections, state)
+    return PathResult(tuple(results), tuple(substeps), bisections, state, next_size)

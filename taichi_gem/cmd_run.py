@@ -451,9 +451,8 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
                 status("failed", k - 1, lam, str(exc))
                 return RunSummary("failed", done, k - 1, lam, str(exc), out)
             state, lam = pr.state, target
-            if sv.carry_substep:  # twice the last sub-step, as inside a load step
-                ends = [start] + [r.load_factor for r in pr.substeps]
-                carried[0] = sv.grow * abs(ends[-1] - ends[-2])
+            if sv.carry_substep:  # where the sub-steps had got to, as inside a load step
+                carried[0] = pr.next_size
             rec = step_record(k, lam, subs, pr.bisections, material,
                               time.perf_counter() - t0, material.stats.cell_s - c0,
                               rescues=material.stats.rescues - r0)

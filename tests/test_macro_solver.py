@@ -146,6 +146,28 @@ def test_path_is_independent_of_steps_for_hyperelastic_material():
     assert [r.load_factor for r in three.results] == [0.3, 0.6, 1.0], three.results
 
 
+def test_next_size_is_where_the_substeps_had_got_to():
+    """PathResult.next_size: the sub-step length the path would try next. A step done
+    whole: twice it; sub-steps 0.3, 0.6 then the remainder 0.1 (planned 1.2): 1.2, the
+    remainder does not shrink it; quarters after a bisection, each doubled try failing:
+    twice a quarter."""
+    mesh, loading = sheared_block()
+    whole = solve_path(mesh, Cubic(mesh.n_gp), loading, [0.5], rtol=1e-12)
+    assert whole.next_size == pytest.approx(1.0), whole.next_size
+    grown = solve_path(mesh, Cubic(mesh.n_gp), loading, [1.0], rtol=1e-12, first_size=0.3)
+    steps = np.diff([0.0] + [r.load_factor for r in grown.substeps])
+    np.testing.assert_allclose(steps, [0.3, 0.6, 0.1], rtol=1e-12)
+    assert grown.next_size == pytest.approx(1.2), grown.next_size
+    # linear, no state beyond 0.3 of the whole step's strain: 1, 1/2 fail, then quarters,
+    # each doubled try (1/2) failing; after the third the plan is 1/2, the last quarter is
+    # the rest of the step
+    full = np.abs(solve_path(mesh, Fragile(mesh.n_gp, np.inf), loading, [1.0]).state.strain).max()
+    cut = solve_path(mesh, Fragile(mesh.n_gp, 0.3 * full), loading, [1.0])
+    steps = np.diff([0.0] + [r.load_factor for r in cut.substeps])
+    np.testing.assert_allclose(steps, [0.25] * 4, rtol=1e-12)
+    assert cut.next_size == pytest.approx(0.5), cut.next_size
+
+
 class SingularTrial(Cubic):
     """Cubic, but every trial with a non-zero step returns a zero (singular) tangent."""
 
