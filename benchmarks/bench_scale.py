@@ -11,8 +11,9 @@ cells) and Krylov iterations per Newton iteration.
     python benchmarks/bench_scale.py [--cells 1 8 64 512 2048] [--disks 50 200 800 1600]
     python benchmarks/bench_scale.py --bicg-forms --cells 1 8 64 512 2048
 
-``--bicg-forms``: the two BiCGSTAB forms (krylov.BICG_FORM: "disks", batch-wide launches
-per iteration; "cells", each cell's whole solve in one thread) side by side, alternating
+``--bicg-forms``: the two forms of the cells' iterative loops (backend.CELL_LOOPS: False,
+"disks", batch-wide launches per iteration; True, "cells", each cell's whole BiCGSTAB
+solve and each chunk of FIRE steps in one thread) side by side, alternating
 in one process, on the increment and on the tangent that follows it (best of --repeat).
 """
 
@@ -45,7 +46,7 @@ def _one(pk, n, repeat):
 
 def _forms(pk, n, repeat):
     """Best increment and tangent times of both BiCGSTAB forms, alternating."""
-    from taichi_gem import krylov
+    from taichi_gem import backend
     from taichi_gem.batch import CellBatch
     from taichi_gem.params import ContactParams, SolverSettings
 
@@ -58,7 +59,7 @@ def _forms(pk, n, repeat):
     stress = {}
     for _ in range(repeat):
         for form in best:
-            krylov.BICG_FORM = form
+            backend.CELL_LOOPS = form == "cells"
             t0 = time.perf_counter()
             assert b.solve(dE).all_converged
             t1 = time.perf_counter()
@@ -67,7 +68,7 @@ def _forms(pk, n, repeat):
             best[form] = [min(best[form][0], t1 - t0), min(best[form][1], t2 - t1)]
             stress[form] = (b.stress_voigt().copy(), C.copy())
             b.revert()
-    krylov.BICG_FORM = None
+    backend.CELL_LOOPS = None
     same = all(np.array_equal(a, c) for a, c in zip(stress["disks"], stress["cells"]))
     return best, same
 

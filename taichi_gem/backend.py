@@ -42,6 +42,18 @@ _runtime: Runtime | None = None
 SERIAL_BELOW_DISKS = 50000
 
 
+# Each cell's iterative loops (a BiCGSTAB solve, a chunk of FIRE steps) in one thread, one
+# launch for all its iterations (True), or batch-wide launches per iteration, parallel over
+# disks (False: what a GPU needs). None: True on the CPU backend. Same bits either way
+# (docs/cell_solver.md, "A cell's whole BiCGSTAB solve in one thread").
+CELL_LOOPS: bool | None = None
+
+
+def cell_loops() -> bool:
+    """Whether iterative loops run per cell in one thread (see :data:`CELL_LOOPS`)."""
+    return runtime_info().on_cpu if CELL_LOOPS is None else bool(CELL_LOOPS)
+
+
 def serial_launches(n_disks: int) -> bool:
     """Whether a batch of ``n_disks`` disks compiles its loops serialized: on the CPU
     backend below :data:`SERIAL_BELOW_DISKS`, never on a GPU (one thread there)."""

@@ -15,14 +15,10 @@ import numpy as np
 
 from taichi_gem import kernels_krylov as kk
 from taichi_gem import kernels_stiffness as ks
+from taichi_gem.backend import cell_loops
 
 
 POLL_EVERY = 2  # BiCGSTAB iterations between polls of the cells' active flags
-# BiCGSTAB form: "cells" solves each cell whole in one thread (kernels_krylov.bicg_kt_cells:
-# the cell's data stay in cache over its iterations); "disks" runs the iterations batch-wide,
-# parallel over disks (two launches per iteration: what a GPU needs). None: "cells" on the
-# CPU backend, "disks" elsewhere. Both give the same iterates (docs/cell_solver.md).
-BICG_FORM: str | None = None
 
 
 @dataclass
@@ -148,7 +144,7 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     mask = np.asarray(mask, dtype=bool)
     st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
     b.set_active(mask)
-    if _bicg_form() == "cells":
+    if cell_loops():  # each cell's whole solve in one thread (CPU)
         kk.bicg_kt_cells(b.d0, b.nd, b.active, rtol, int(maxit), st, b.Minv, b.kn, op.reg,
                          b.shift, b.e_cnt, b.e_j, b.kt_J, rhs, x, r, rhat, p, phat, v, s, z, t,
                          conv, iters, b.serial)
@@ -165,14 +161,6 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
         kk.bicg_kt_second(b.d0, b.nd, b.d_cell, b.active, rtol, st, b.Minv, b.kn, op.reg,
                           b.shift, b.e_cnt, b.e_j, b.kt_J, s, z, t, rhat, x, r, conv, b.serial)
     return _bicg_result(b, mask)
-
-
-def _bicg_form() -> str:
-    if BICG_FORM is not None:
-        return BICG_FORM
-    from taichi_gem.backend import runtime_info
-
-    return "cells" if runtime_info().on_cpu else "disks"
 
 
 def _bicg_result(b, mask) -> KrylovResult:

@@ -87,13 +87,13 @@ def test_pcg_increment_equals_direct_solve(ti_runtime):
 
 
 def test_the_two_bicgstab_forms_give_the_same_bits(ti_runtime, monkeypatch):
-    """krylov.BICG_FORM: the whole-cell form (each cell's iterations in one thread, the
+    """backend.CELL_LOOPS: the whole-cell form (each cell's iterations in one thread, the
     CPU default) and the batch-wide form (two launches per iteration, for GPUs) do the
     same arithmetic in the same order: the same x, relres, iterations and converged flags
     for a masked batch of different cells, also when the iterations run out (maxit 3; the
     shipped cell's affine trial also stagnates over 500), and the same stress, counts and
     tangent after a sheared step."""
-    from taichi_gem import krylov, solver
+    from taichi_gem import backend, krylov, solver
     from taichi_gem.generate import default_packing_path
     from taichi_gem.packing import read_packing
 
@@ -101,7 +101,7 @@ def test_the_two_bicgstab_forms_give_the_same_bits(ti_runtime, monkeypatch):
              jammed_hex(8, 6, seed=8)]
     out = {}
     for form in ("disks", "cells"):
-        monkeypatch.setattr(krylov, "BICG_FORM", form)
+        monkeypatch.setattr(backend, "CELL_LOOPS", form == "cells")
         b = equilibrated(cells, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0))
         mask = np.array([True, False, True])
         solver.set_step(b, 1e-4 * U11 + 2e-4 * U12, mask)
