@@ -9,12 +9,14 @@ Prints wall time, ms per cell-step, us per disk per solve, Newton iterations (ma
 cells) and Krylov iterations per Newton iteration.
 
     python benchmarks/bench_scale.py [--cells 1 8 64 512 2048] [--disks 50 200 800 1600]
-    python benchmarks/bench_scale.py --bicg-forms --cells 1 8 64 512 2048
+    python benchmarks/bench_scale.py --cell-loops --cells 1 8 64 512 2048
 
-``--bicg-forms``: the two forms of the cells' iterative loops (backend.CELL_LOOPS: False,
+``--cell-loops``: the two forms of the cells' iterative loops (backend.CELL_LOOPS: False,
 "disks", batch-wide launches per iteration; True, "cells", each cell's whole BiCGSTAB
-solve and each chunk of FIRE steps in one thread) side by side, alternating
-in one process, on the increment and on the tangent that follows it (best of --repeat).
+solve and each chunk of FIRE steps in one thread) side by side, alternating in one
+process: the increment, the tangent that follows it, and --fire FIRE steps of the cells
+after every disk is shaken by up to 2 % of its radius (best of --repeat; each form's
+results compared bit for bit).
 """
 
 import argparse
@@ -44,19 +46,22 @@ def _one(pk, n, repeat):
     return best, its, kry, bool(rep.all_converged)
 
 
-def _forms(pk, n, repeat):
-    """Best increment and tangent times of both BiCGSTAB forms, alternating."""
+def _forms(pk, n, repeat, fire_steps):
+    """Best increment, tangent and relaxation times of both loop forms, alternating."""
     from taichi_gem import backend
     from taichi_gem.batch import CellBatch
     from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.relax import relax
 
     b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
                   SolverSettings(tol_eq=1e-8))
     assert b.solve(np.zeros((2, 2))).all_converged
     b.commit()
     dE = np.array([[0.0, 0.0], [0.0, -1e-4]])
-    best = {f: [np.inf, np.inf] for f in ("disks", "cells")}
-    stress = {}
+    r = b.r.to_numpy()
+    shake = 0.02 * r[:, None] * np.random.default_rng(4).uniform(-1, 1, (b.n, 3))
+    best = {f: [np.inf] * 3 for f in ("disks", "cells")}
+    out = {}
     for _ in range(repeat):
         for form in best:
             backend.CELL_LOOPS = form == "cells"
@@ -65,11 +70,18 @@ def _forms(pk, n, repeat):
             t1 = time.perf_counter()
             C = b.tangent()
             t2 = time.perf_counter()
-            best[form] = [min(best[form][0], t1 - t0), min(best[form][1], t2 - t1)]
-            stress[form] = (b.stress_voigt().copy(), C.copy())
+            got = [b.stress_voigt().copy(), C.copy()]
             b.revert()
+            b.du.from_numpy(shake)
+            t3 = time.perf_counter()
+            relax(b, np.ones(n, bool), 1e-12, fire_steps)
+            t4 = time.perf_counter()
+            got.append(b.du.to_numpy().copy())
+            b.revert()
+            best[form] = [min(a, t) for a, t in zip(best[form], (t1 - t0, t2 - t1, t4 - t3))]
+            out.setdefault(form, got)  # the first round: the same starting state
     backend.CELL_LOOPS = None
-    same = all(np.array_equal(a, c) for a, c in zip(stress["disks"], stress["cells"]))
+    same = all(np.array_equal(a, c) for a, c in zip(out["disks"], out["cells"]))
     return best, same
 
 
@@ -80,8 +92,9 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=8, help="copies per cell size")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--arch", default="cpu")
-    ap.add_argument("--bicg-forms", action="store_true",
-                    help="compare the two BiCGSTAB forms instead (see the docstring)")
+    ap.add_argument("--cell-loops", action="store_true",
+                    help="compare the two forms of the cells' loops instead (see the docstring)")
+    ap.add_argument("--fire", type=int, default=200, help="FIRE steps for --cell-loops")
     args = ap.parse_args(argv)
 
     import taichi_gem
@@ -92,14 +105,15 @@ def main(argv=None):
     pk200 = read_packing(generate.default_packing_path())
     print(f"machine: {platform.processor() or platform.machine()}, {platform.node()}; "
           f"best of {args.repeat}")
-    if args.bicg_forms:
+    if args.cell_loops:
         print(f"{'cells':>6} {'solve disks':>12} {'solve cells':>12} {'ratio':>6} "
-              f"{'tangent disks':>14} {'tangent cells':>14} {'ratio':>6} same bits")
+              f"{'tangent disks':>14} {'tangent cells':>14} {'ratio':>6} "
+              f"{'FIRE disks':>11} {'FIRE cells':>11} {'ratio':>6} same bits")
         for n in args.cells:
-            best, same = _forms(pk200, n, args.repeat)
-            (sd, td), (sc, tc) = best["disks"], best["cells"]
-            print(f"{n:>6} {sd:12.4f} {sc:12.4f} {sd / sc:6.2f} {td:14.4f} {tc:14.4f} "
-                  f"{td / tc:6.2f} {same}")
+            best, same = _forms(pk200, n, args.repeat, args.fire)
+            row = "".join(f" {d:12.4f} {c:12.4f} {d / c:6.2f}"
+                          for d, c in zip(best["disks"], best["cells"]))
+            print(f"{n:>6}{row} {same}")
         return
     print(f"{'cells':>6} {'disks':>6} {'wall s':>9} {'ms/cell':>9} {'us/disk':>9} "
           f"{'newton':>7} {'krylov/newton':>14} ok")

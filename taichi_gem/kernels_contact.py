@@ -35,6 +35,40 @@ def trial_branch(e, i, c, s: ti.template(), du: ti.template(), H0: ti.template()
     return l0, l
 
 
+@ti.func
+def contact_entry(e, i, c, r: ti.template(), s: ti.template(), du: ti.template(),
+                  H0: ti.template(), dE: ti.template(), kn: ti.template(), kt: ti.template(),
+                  mu: ti.template(), e_j: ti.template(), e_k: ti.template(),
+                  T0: ti.template(), bond0: ti.template(), cnf: ti.template(),
+                  ctf: ti.template(), dref: ti.template(), N: ti.template(), T: ti.template(),
+                  status: ti.template(), bond: ti.template(), nvec: ti.template(),
+                  dist: ti.template(), lvec: ti.template(), l0vec: ti.template(),
+                  bonds: ti.template()):
+    """The trial contact of owner entry e of disk i in cell c (body of update_contacts)."""
+    j = e_j[e]
+    l0, l = trial_branch(e, i, c, s, du, H0, dE, e_j, e_k)
+    d = l.norm()
+    n = l / d
+    t = ti.Vector([-n[1], n[0]])
+    delta = r[i] + r[j] - d
+    dut = t.dot(l - l0) - (du[i][2] + du[j][2])
+    b = 0
+    if ti.static(bonds):
+        b = 1 if bond0[e] == BOND_HOLDS else 0
+    Nc, Tc, st, brk = contact_law(
+        delta, dref[e], dut, T0[e], b, cnf[e], ctf[e], kn[c], kt[c], mu[c]
+    )
+    N[e] = Nc
+    T[e] = Tc
+    status[e] = st
+    if ti.static(bonds):
+        bond[e] = bond0[e] if brk == 0 else BOND_HOLDS + brk
+    nvec[e] = n
+    dist[e] = d
+    lvec[e] = l
+    l0vec[e] = l0
+
+
 @ti.kernel
 def update_contacts(
     M: ti.i32, d_cell: ti.types.ndarray(), r: ti.types.ndarray(), s: ti.types.ndarray(),
@@ -65,34 +99,31 @@ def update_contacts(
             for q in range(e_cnt[i]):
                 e = q * e_cnt.shape[0] + i
                 if e_own[e] != 0:
-                    j = e_j[e]
-                    l0, l = trial_branch(e, i, c, s, du, H0, dE, e_j, e_k)
-                    d = l.norm()
-                    n = l / d
-                    t = ti.Vector([-n[1], n[0]])
-                    delta = r[i] + r[j] - d
-                    dut = t.dot(l - l0) - (du[i][2] + du[j][2])
-                    b = 0
-                    if ti.static(bonds):
-                        b = 1 if bond0[e] == BOND_HOLDS else 0
-                    Nc, Tc, st, brk = contact_law(
-                        delta, dref[e], dut, T0[e], b, cnf[e], ctf[e], kn[c], kt[c], mu[c]
-                    )
-                    N[e] = Nc
-                    T[e] = Tc
-                    status[e] = st
-                    if ti.static(bonds):
-                        bond[e] = bond0[e] if brk == 0 else BOND_HOLDS + brk
-                    nvec[e] = n
-                    dist[e] = d
-                    lvec[e] = l
-                    l0vec[e] = l0
+                    contact_entry(e, i, c, r, s, du, H0, dE, kn, kt, mu, e_j, e_k, T0, bond0,
+                                  cnf, ctf, dref, N, T, status, bond, nvec, dist, lvec, l0vec,
+                                  bonds)
 
 
 @ti.func
 def contact_force(N, T, n):
     """Force of i on j, f = N n + T t (N), with t = (-n2, n1)."""
     return N * n + T * ti.Vector([-n[1], n[0]])
+
+
+@ti.func
+def disk_out_of_balance(i, e_cnt: ti.template(), e_own: ti.template(), e_mate: ti.template(),
+                        N: ti.template(), T: ti.template(), nvec: ti.template()):
+    """The out-of-balance generalized force of disk i (body of disk_residual), N."""
+    acc = ti.Vector([0.0, 0.0, 0.0])
+    for q in range(e_cnt[i]):
+        e = q * e_cnt.shape[0] + i
+        sgn = -1.0
+        if e_own[e] == 0:
+            e = e_mate[q * e_cnt.shape[0] + i]
+            sgn = 1.0
+        f = contact_force(N[e], T[e], nvec[e])
+        acc += ti.Vector([sgn * f[0], sgn * f[1], -T[e]])
+    return acc
 
 
 @ti.kernel
@@ -111,16 +142,7 @@ def disk_residual(
     for i in range(d_cell.shape[0]):
         c = d_cell[i]
         if active[c] != 0:
-            acc = ti.Vector([0.0, 0.0, 0.0])
-            for q in range(e_cnt[i]):
-                e = q * e_cnt.shape[0] + i
-                sgn = -1.0
-                if e_own[e] == 0:
-                    e = e_mate[q * e_cnt.shape[0] + i]
-                    sgn = 1.0
-                f = contact_force(N[e], T[e], nvec[e])
-                acc += ti.Vector([sgn * f[0], sgn * f[1], -T[e]])
-            res[i] = acc
+            res[i] = disk_out_of_balance(i, e_cnt, e_own, e_mate, N, T, nvec)
 
 
 @ti.kernel

@@ -51,6 +51,17 @@ def precondition(
             z[i] = Minv[i] @ r[i]
 
 
+@ti.func
+def subtract_mean_translation(c, d0: ti.template(), nd: ti.template(), v: ti.template()):
+    """Subtract cell c's mean translation from v (body of remove_mean_translation)."""
+    m = ti.Vector([0.0, 0.0])
+    for i in range(d0[c], d0[c] + nd[c]):
+        m += ti.Vector([v[i][0], v[i][1]])
+    m /= nd[c]
+    for i in range(d0[c], d0[c] + nd[c]):
+        v[i] -= ti.Vector([m[0], m[1], 0.0])
+
+
 @ti.kernel
 def remove_mean_translation(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
@@ -60,12 +71,7 @@ def remove_mean_translation(
     ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
-            m = ti.Vector([0.0, 0.0])
-            for i in range(d0[c], d0[c] + nd[c]):
-                m += ti.Vector([v[i][0], v[i][1]])
-            m /= nd[c]
-            for i in range(d0[c], d0[c] + nd[c]):
-                v[i] -= ti.Vector([m[0], m[1], 0.0])
+            subtract_mean_translation(c, d0, nd, v)
 
 
 @ti.func

@@ -10,7 +10,33 @@ r * rotation of each disk capped at frac * r_i (mm).
 
 import taichi as ti
 
-from taichi_gem.kernels_krylov import clamped
+from taichi_gem.kernels_contact import contact_entry, disk_out_of_balance
+from taichi_gem.kernels_krylov import clamped, subtract_mean_translation
+
+
+@ti.func
+def _power(c, d0: ti.template(), nd: ti.template(), Minv: ti.template(), res: ti.template(),
+           v: ti.template(), z: ti.template()):
+    """z = Minv res over cell c's disks; returns (v . res, v . v, z . z) (body of fire_power)."""
+    P = 0.0
+    vv = 0.0
+    zz = 0.0
+    for i in range(d0[c], d0[c] + nd[c]):
+        zi = Minv[i] @ res[i]
+        z[i] = zi
+        P += v[i].dot(res[i])
+        vv += v[i].dot(v[i])
+        zz += zi.dot(zi)
+    return P, vv, zz
+
+
+@ti.func
+def _move(i, a, b, dt, z: ti.template(), r: ti.template(), frac, v: ti.template(),
+          du: ti.template()):
+    """v_i = a v_i + (b + dt) z_i; du_i += dt v_i, capped (body of fire_move)."""
+    vi = a * v[i] + (b + dt) * z[i]
+    v[i] = vi
+    du[i] += clamped(dt * vi, frac * r[i])
 
 
 @ti.kernel
@@ -23,15 +49,7 @@ def fire_power(
     ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
-            P = 0.0
-            vv = 0.0
-            zz = 0.0
-            for i in range(d0[c], d0[c] + nd[c]):
-                zi = Minv[i] @ res[i]
-                z[i] = zi
-                P += v[i].dot(res[i])
-                vv += v[i].dot(v[i])
-                zz += zi.dot(zi)
+            P, vv, zz = _power(c, d0, nd, Minv, res, v, z)
             out[c] = ti.Vector([P, vv, zz])
 
 
@@ -47,6 +65,80 @@ def fire_move(
         c = d_cell[i]
         if active[c] != 0:
             k = coef[c]
-            vi = k[0] * v[i] + (k[1] + k[2]) * z[i]
-            v[i] = vi
-            du[i] += clamped(k[2] * vi, frac * r[i])
+            _move(i, k[0], k[1], k[2], z, r, frac, v, du)
+
+
+# ----------------------------------------------------------------------------------
+# Up to n FIRE steps of every active cell in one launch, each cell's in one thread (CPU,
+# backend.cell_loops): the same arithmetic as a step of relax.py's host loop (fire_power,
+# the host's FIRE update of the cell's dt, alpha and positive-power count, fire_move,
+# remove_mean_translation, update_contacts, disk_residual), in the same order.
+
+
+@ti.kernel
+def fire_steps(
+    n_steps: ti.i32, n_min: ti.i32, f_inc: float, f_dec: float, alpha0: float,
+    f_alpha: float, dt_max: float, frac: float,
+    d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
+    fire_f: ti.types.ndarray(), fire_i: ti.types.ndarray(), Minv: ti.types.ndarray(),
+    res: ti.types.ndarray(), v: ti.types.ndarray(), z: ti.types.ndarray(),
+    r: ti.types.ndarray(), s: ti.types.ndarray(), du: ti.types.ndarray(),
+    H0: ti.types.ndarray(), dE: ti.types.ndarray(), kn: ti.types.ndarray(),
+    kt: ti.types.ndarray(), mu: ti.types.ndarray(), e_cnt: ti.types.ndarray(),
+    e_j: ti.types.ndarray(), e_k: ti.types.ndarray(), e_own: ti.types.ndarray(),
+    e_mate: ti.types.ndarray(), T0: ti.types.ndarray(), bond0: ti.types.ndarray(),
+    cnf: ti.types.ndarray(), ctf: ti.types.ndarray(), dref: ti.types.ndarray(),
+    N: ti.types.ndarray(), T: ti.types.ndarray(), status: ti.types.ndarray(),
+    bond: ti.types.ndarray(), nvec: ti.types.ndarray(), dist: ti.types.ndarray(),
+    lvec: ti.types.ndarray(), l0vec: ti.types.ndarray(), bonds: ti.template(),
+    serial: ti.template(),
+):
+    """Per active cell c, while fire_i[c] = (n_pos, steps, cap) has steps < cap, at most
+    ``n_steps`` FIRE steps with fire_f[c] = (dt, alpha, -): power P = v . r, mixing
+    v <- (1 - alpha) v + alpha |v| z/|z| and dt growth after n_min positive steps, or
+    v = 0, dt *= f_dec, alpha = alpha0 when P <= 0; then v += dt z, du += dt v (capped),
+    the mean translation removed, the cell's contacts and residual updated."""
+    ti.loop_config(serialize=serial)
+    for c in range(d0.shape[0]):
+        if active[c] != 0:
+            k = fire_f[c]
+            dt, alpha = k[0], k[1]
+            cnt = fire_i[c]
+            npos, steps, cap = cnt[0], cnt[1], cnt[2]
+            done = 0
+            while done < n_steps and steps < cap:
+                P, vv, zz = _power(c, d0, nd, Minv, res, v, z)
+                vv = ti.sqrt(ti.max(vv, 0.0))
+                zz = ti.sqrt(ti.max(zz, 0.0))
+                mix = 0.0
+                if zz > 0:
+                    mix = alpha * vv / zz
+                a = 0.0
+                b = 0.0
+                if P > 0:
+                    npos += 1
+                    a = 1.0 - alpha
+                    b = mix
+                    if npos > n_min:
+                        dt = ti.min(dt * f_inc, dt_max)
+                        alpha *= f_alpha
+                else:
+                    dt *= f_dec
+                    alpha = alpha0
+                    npos = 0
+                for i in range(d0[c], d0[c] + nd[c]):
+                    _move(i, a, b, dt, z, r, frac, v, du)
+                subtract_mean_translation(c, d0, nd, du)
+                for i in range(d0[c], d0[c] + nd[c]):
+                    for q in range(e_cnt[i]):
+                        e = q * e_cnt.shape[0] + i
+                        if e_own[e] != 0:
+                            contact_entry(e, i, c, r, s, du, H0, dE, kn, kt, mu, e_j, e_k,
+                                          T0, bond0, cnf, ctf, dref, N, T, status, bond, nvec,
+                                          dist, lvec, l0vec, bonds)
+                for i in range(d0[c], d0[c] + nd[c]):
+                    res[i] = disk_out_of_balance(i, e_cnt, e_own, e_mate, N, T, nvec)
+                steps += 1
+                done += 1
+            fire_f[c] = ti.Vector([dt, alpha, 0.0])
+            fire_i[c] = ti.Vector([npos, steps, cap])

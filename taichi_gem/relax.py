@@ -24,6 +24,7 @@ import numpy as np
 
 from taichi_gem import kernels_krylov as kk
 from taichi_gem import kernels_relax as kr
+from taichi_gem.backend import cell_loops
 
 DT0, DT_MAX = 0.1, 1.0  # pseudo time steps (mass = K_S diagonal blocks)
 N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99  # FIRE's published values
@@ -57,6 +58,8 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
                b.serial)
     solver.update_contacts(b, act)
     solver.prepare_operators(b, act, shift=0.0)
+    if cell_loops():
+        return _relax_in_chunks(b, act, target, cap, cells)
     for k in range(int(cap[act].max())):
         act &= steps < cap
         if not act.any():
@@ -96,5 +99,44 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du, b.serial)
         solver.update_contacts(b, act)
         steps[act] += 1
+    solver._ratios(b, np.asarray(cells, dtype=bool))
+    return steps
+
+
+def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
+    """The loop of :func:`relax` with the CHECK_EVERY steps between two checks of a cell
+    in one launch (kernels_relax.fire_steps, each cell in one thread): the same steps,
+    checks and bits, without the host's part of every step."""
+    from taichi_gem import solver
+
+    st = b.settings
+    C = b.C
+    b.fire_coef.from_numpy(np.tile(np.array([DT0, ALPHA0, 0.0], dtype=b.npf), (C, 1)))
+    count = np.zeros((C, 3), dtype=np.int32)
+    count[:, 2] = np.minimum(cap, np.iinfo(np.int32).max)
+    b.fire_count.from_numpy(count)
+    steps = np.zeros(C, dtype=np.int64)
+    for k in range(0, int(cap[act].max()), CHECK_EVERY):
+        act &= steps < cap
+        if not act.any():
+            break
+        ratio, bad = solver._ratios(b, act)
+        act &= ~bad & (ratio > target)
+        if not act.any():
+            break
+        if k > 0:
+            stale = solver.lists_stale(b, act)
+            if stale.any():
+                solver.rebuild_neighbours(b, stale)
+                solver.update_contacts(b, stale)
+            solver.prepare_operators(b, act, shift=0.0)
+        b.set_active(act)
+        kr.fire_steps(CHECK_EVERY, N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA, DT_MAX,
+                      st.max_step_fraction, b.d0, b.nd, b.active, b.fire_coef, b.fire_count,
+                      b.Minv, b.res, b.fire_v, b.work["z"], b.r, b.s, b.du, b.H0, b.dE, b.kn,
+                      b.kt, b.mu, b.e_cnt, b.e_j, b.e_k, b.e_own, b.e_mate, b.T0, b.bond0,
+                      b.cnf, b.ctf, b.dref, b.N, b.T, b.status, b.bond, b.nvec, b.dist, b.lvec,
+                      b.l0vec, b.features.bonds, b.serial)
+        steps = b.host(b.fire_count)[:, 1].astype(np.int64)
     solver._ratios(b, np.asarray(cells, dtype=bool))
     return steps

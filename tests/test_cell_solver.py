@@ -516,21 +516,24 @@ def _shaken(b, cell, amplitude, seed):
     return sl
 
 
-def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime):
+def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime, monkeypatch):
     """The pseudo-dynamic fallback (taichi_gem/relax.py): every disk of the converged
     200-disk cell shaken by up to 0.5 % of its radius (about its contact overlaps; residual
     4x the mean contact force);
     FIRE brings the largest residual below 1e-3 of the mean contact force, the Newton
     iteration then reaches tol_eq; the result is the same bitwise alone and in a batch
-    with a different cell."""
-    from taichi_gem import solver
+    with a different cell, and with the FIRE steps run by the host loop or in chunks of
+    one launch per cell (backend.CELL_LOOPS)."""
+    from taichi_gem import backend, solver
     from taichi_gem.packing import read_packing
     from taichi_gem.relax import relax
     from taichi_gem.generate import default_packing_path
 
     pk = read_packing(default_packing_path())
     out = []
-    for packs, c in (([pk], 0), ([jammed_hex(4, 4, seed=3), pk], 1)):
+    for per_cell, packs, c in ((False, [pk], 0), (False, [jammed_hex(4, 4, seed=3), pk], 1),
+                               (True, [pk], 0), (True, [jammed_hex(4, 4, seed=3), pk], 1)):
+        monkeypatch.setattr(backend, "CELL_LOOPS", per_cell)
         b = equilibrated(packs, ContactParams(50, 35, 25), SolverSettings())
         solver.set_step(b, np.zeros((2, 2)), np.ones(b.C, bool))
         sl = _shaken(b, c, 0.005, seed=7)
@@ -546,8 +549,9 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime):
         rep = solver.equilibrate(b, cells)
         assert rep.converged[c], f"Newton after relaxation: {rep.residual[c]:.3g}"
         out.append((steps[c], b.du.to_numpy()[sl].copy(), b.stress_voigt()[c]))
-    assert out[0][0] == out[1][0], "relaxation steps depend on the batch"
-    assert np.array_equal(out[0][1], out[1][1]) and np.array_equal(out[0][2], out[1][2])
+    for k in (1, 2, 3):
+        assert out[0][0] == out[k][0], f"relaxation steps depend on the batch or form ({k})"
+        assert np.array_equal(out[0][1], out[k][1]) and np.array_equal(out[0][2], out[k][2]), k
 
 
 def test_stalled_cell_within_tol_stall_is_accepted_and_flagged(ti_runtime):
