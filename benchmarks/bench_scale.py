@@ -53,17 +53,20 @@ def _forms(pk, n, repeat, fire_steps):
     from taichi_gem.params import ContactParams, SolverSettings
     from taichi_gem.relax import relax
 
-    b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
-                  SolverSettings(tol_eq=1e-8))
-    assert b.solve(np.zeros((2, 2))).all_converged
-    b.commit()
+    batches = {}
+    for form in ("disks", "cells"):  # one each: a solve's list rebuilds outlive its revert
+        backend.CELL_LOOPS = form == "cells"
+        batches[form] = b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
+                                      SolverSettings(tol_eq=1e-8))
+        assert b.solve(np.zeros((2, 2))).all_converged
+        b.commit()
     dE = np.array([[0.0, 0.0], [0.0, -1e-4]])
     r = b.r.to_numpy()
     shake = 0.02 * r[:, None] * np.random.default_rng(4).uniform(-1, 1, (b.n, 3))
     best = {f: [np.inf] * 3 for f in ("disks", "cells")}
     out = {}
     for _ in range(repeat):
-        for form in best:
+        for form, b in batches.items():
             backend.CELL_LOOPS = form == "cells"
             t0 = time.perf_counter()
             assert b.solve(dE).all_converged
@@ -79,7 +82,7 @@ def _forms(pk, n, repeat, fire_steps):
             got.append(b.du.to_numpy().copy())
             b.revert()
             best[form] = [min(a, t) for a, t in zip(best[form], (t1 - t0, t2 - t1, t4 - t3))]
-            out.setdefault(form, got)  # the first round: the same starting state
+            out.setdefault(form, got)  # the first round: the same state in both batches
     backend.CELL_LOOPS = None
     same = all(np.array_equal(a, c) for a, c in zip(out["disks"], out["cells"]))
     return best, same
