@@ -36,6 +36,7 @@ from typing import Sequence
 import numpy as np
 import taichi as ti
 from taichi.lang._ndarray import ScalarNdarray
+from taichi.lang.matrix import MatrixNdarray, VectorNdarray
 from taichi.lang.util import to_numpy_type
 
 from taichi_gem import kernels_state as kst
@@ -525,16 +526,62 @@ class CellBatch:
     def host(self, arr) -> np.ndarray:
         """A copy of the Taichi array ``arr`` as a NumPy array (``arr.to_numpy()``).
 
-        On the CPU backend a scalar array of 1 or 2 dimensions is copied by a kernel that
-        writes straight into a new NumPy array: ``to_numpy`` allocates through Taichi and
-        launches a parallel copy, ~160 us for a small array against ~35 us
-        (docs/cell_solver.md, "Serial launches of small batches"). Same values.
+        On the CPU backend a scalar array of 1 or 2 dimensions, and a vector or matrix
+        array of one index, is copied by a kernel that writes straight into a new NumPy
+        array: ``to_numpy`` allocates through Taichi and launches a parallel copy, ~160 us
+        for a small array against ~35 us (docs/cell_solver.md, "Serial launches of small
+        batches"), milliseconds when the cores are busy. Same values.
         """
-        if self.runtime.on_cpu and isinstance(arr, ScalarNdarray) and len(arr.shape) in (1, 2):
-            out = np.empty(arr.shape, dtype=to_numpy_type(arr.dtype))
-            (kst.copy_1d if len(arr.shape) == 1 else kst.copy_2d)(arr, out, self.serial)
-            return out
+        if self.runtime.on_cpu:
+            dt = to_numpy_type(arr.dtype)
+            if isinstance(arr, ScalarNdarray) and len(arr.shape) in (1, 2):
+                out = np.empty(arr.shape, dtype=dt)
+                (kst.copy_1d if len(arr.shape) == 1 else kst.copy_2d)(arr, out, self.serial)
+                return out
+            if isinstance(arr, VectorNdarray) and len(arr.shape) == 1:
+                out = np.empty(arr.shape + (arr.n,), dtype=dt)
+                kst.store_vec(arr, out, arr.n, self.serial)
+                return out
+            if isinstance(arr, MatrixNdarray) and len(arr.shape) == 1:
+                out = np.empty(arr.shape + (arr.n, arr.m), dtype=dt)
+                kst.store_mat(arr, out, arr.n, arr.m, self.serial)
+                return out
         return arr.to_numpy()
+
+    def upload(self, arr, values) -> None:
+        """``arr.from_numpy(values)``, by a serial kernel on the CPU backend for 1-D and 2-D
+        scalar arrays and for vector and matrix arrays of one index (the per-cell ones):
+        ``from_numpy`` launches a parallel copy, which waits for the thread pool (up to
+        milliseconds for a few bytes when the cores are busy). Same values."""
+        v = np.ascontiguousarray(values, dtype=to_numpy_type(arr.dtype))
+        if self.runtime.on_cpu:
+            if isinstance(arr, ScalarNdarray) and v.ndim in (1, 2) and v.shape == arr.shape:
+                (kst.copy_1d if v.ndim == 1 else kst.copy_2d)(v, arr, self.serial)
+                return
+            if isinstance(arr, VectorNdarray) and v.shape == arr.shape + (arr.n,):
+                kst.load_vec(v, arr, arr.n, self.serial)
+                return
+            if isinstance(arr, MatrixNdarray) and v.shape == arr.shape + (arr.n, arr.m):
+                kst.load_mat(v, arr, arr.n, arr.m, self.serial)
+                return
+        arr.from_numpy(v)
+
+    def fill(self, arr, value) -> None:
+        """``arr.fill(value)``, by a serial kernel on the CPU for a 1-D float array (as
+        :meth:`upload`)."""
+        if (self.runtime.on_cpu and isinstance(arr, ScalarNdarray) and len(arr.shape) == 1
+                and arr.dtype in (ti.f32, ti.f64)):
+            kst.fill_1d(arr, float(value), self.serial)
+        else:
+            arr.fill(value)
+
+    def copy(self, src, dst) -> None:
+        """``dst.copy_from(src)`` (same shape and type), serial on the CPU where the batch
+        is (:attr:`serial`)."""
+        if self.runtime.on_cpu and len(src.shape) == 1:
+            kst.copy_1d(src, dst, self.serial)
+        else:
+            dst.copy_from(src)
 
     def contact_counts(self) -> np.ndarray:
         """(C, 3) int: active contacts, sliding contacts, broken bonds."""
@@ -599,7 +646,7 @@ class CellBatch:
         m = np.asarray(mask, dtype=np.int32)
         if self._active_np is not None and np.array_equal(m, self._active_np):
             return
-        self.active.from_numpy(m)
+        self.upload(self.active, m)
         self._active_np = m.copy()
 
     def forget_active(self) -> None:

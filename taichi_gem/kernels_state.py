@@ -89,3 +89,53 @@ def copy_2d(src: ti.types.ndarray(ndim=2), dst: ti.types.ndarray(ndim=2), serial
     ti.loop_config(serialize=serial)
     for i, j in ti.ndrange(src.shape[0], src.shape[1]):
         dst[i, j] = src[i, j]
+
+
+@ti.kernel
+def load_vec(src: ti.types.ndarray(ndim=2), dst: ti.types.ndarray(ndim=1), n: ti.template(),
+             serial: ti.template()):
+    """dst[i] = src[i, :n] for a vector ndarray dst from a host (C, n) array."""
+    ti.loop_config(serialize=serial)
+    for i in range(src.shape[0]):
+        for k in ti.static(range(n)):
+            dst[i][k] = src[i, k]
+
+
+@ti.kernel
+def load_mat(src: ti.types.ndarray(ndim=3), dst: ti.types.ndarray(ndim=1), n: ti.template(),
+             m: ti.template(), serial: ti.template()):
+    """dst[i] = src[i] for a matrix ndarray dst from a host (C, n, m) array."""
+    ti.loop_config(serialize=serial)
+    for i in range(src.shape[0]):
+        for a in ti.static(range(n)):
+            for b in ti.static(range(m)):
+                dst[i][a, b] = src[i, a, b]
+
+
+@ti.kernel
+def fill_1d(dst: ti.types.ndarray(ndim=1), value: ti.f64, serial: ti.template()):
+    """dst[:] = value for a 1-D scalar ndarray."""
+    ti.loop_config(serialize=serial)
+    for i in range(dst.shape[0]):
+        dst[i] = value
+
+
+@ti.kernel
+def store_vec(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=2), n: ti.template(),
+              serial: ti.template()):
+    """dst[i, :n] = src[i]: a vector ndarray into a host (C, n) array."""
+    ti.loop_config(serialize=serial)
+    for i in range(src.shape[0]):
+        for k in ti.static(range(n)):
+            dst[i, k] = src[i][k]
+
+
+@ti.kernel
+def store_mat(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=3), n: ti.template(),
+              m: ti.template(), serial: ti.template()):
+    """dst[i] = src[i]: a matrix ndarray into a host (C, n, m) array."""
+    ti.loop_config(serialize=serial)
+    for i in range(src.shape[0]):
+        for a in ti.static(range(n)):
+            for b in ti.static(range(m)):
+                dst[i, a, b] = src[i][a, b]

@@ -66,8 +66,8 @@ def _dot(batch, a, c, out_key="d"):
 def _lincomb(batch, alpha, x, beta, y, out):
     a = batch.cell_scal["a"]
     bb = batch.cell_scal["b"]
-    a.from_numpy(np.asarray(alpha, dtype=batch.npf))
-    bb.from_numpy(np.asarray(beta, dtype=batch.npf))
+    batch.upload(a, alpha)
+    batch.upload(bb, beta)
     kk.lincomb(batch.d_cell, batch.active, a, x, bb, y, out, batch.serial)
 
 

@@ -93,7 +93,7 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
         # FIRE mixing (or v = 0 where P <= 0), then v += dt a and du += dt v
         coef = np.column_stack([np.where(up, 1.0 - alpha_now, 0.0),
                                 np.where(up, mix, 0.0), dt])
-        b.fire_coef.from_numpy(coef.astype(b.npf))
+        b.upload(b.fire_coef, coef)
         kr.fire_move(b.d_cell, b.active, b.fire_coef, z, b.r, st.max_step_fraction, v, b.du,
                      b.serial)
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du, b.serial)
@@ -111,10 +111,10 @@ def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
 
     st = b.settings
     C = b.C
-    b.fire_coef.from_numpy(np.tile(np.array([DT0, ALPHA0, 0.0], dtype=b.npf), (C, 1)))
+    b.upload(b.fire_coef, np.tile(np.array([DT0, ALPHA0, 0.0]), (C, 1)))
     count = np.zeros((C, 3), dtype=np.int32)
     count[:, 2] = np.minimum(cap, np.iinfo(np.int32).max)
-    b.fire_count.from_numpy(count)
+    b.upload(b.fire_count, count)
     steps = np.zeros(C, dtype=np.int64)
     for k in range(0, int(cap[act].max()), CHECK_EVERY):
         act &= steps < cap

@@ -266,8 +266,8 @@ def prepare_operators(batch, mask, slip_reg=None, shift=None) -> None:
     st = b.settings
     slip_reg = st.newton_slip_reg if slip_reg is None else slip_reg
     shift = 0.0 if shift is None else shift
-    b.slip_reg.from_numpy(np.broadcast_to(np.asarray(slip_reg, dtype=b.npf), (b.C,)).copy())
-    b.shift.from_numpy(np.broadcast_to(np.asarray(shift, dtype=b.npf), (b.C,)).copy())
+    b.upload(b.slip_reg, np.broadcast_to(np.asarray(slip_reg, dtype=b.npf), (b.C,)))
+    b.upload(b.shift, np.broadcast_to(np.asarray(shift, dtype=b.npf), (b.C,)))
     b.set_active(mask)
     ks.operator_coefficients(b.M, b.d_cell, b.active, b.kn, b.kt, b.mu, st.reg, b.shift,
                              st.slip_factor, b.slip_reg, b.e_cnt, b.e_own, b.e_mate, b.status,
@@ -287,7 +287,7 @@ def _ratios(b, mask):
 
 def _scal(b, value, key="a"):
     a = b.cell_scal[key]
-    a.fill(value)
+    b.fill(a, value)
     return a
 
 
@@ -310,7 +310,7 @@ def set_step(batch, dE, mask) -> None:
     if np.max(np.abs(dE[mask] - np.swapaxes(dE[mask], 1, 2)), initial=0.0) > 1e-14:
         raise ValueError("step strain must be symmetric (give E12 once, tensor component)")
     b.dE_np[mask] = dE[mask]
-    b.dE.from_numpy(b.dE_np.astype(b.npf))
+    b.upload(b.dE, b.dE_np)
 
 
 def _damp(cells, sigma) -> None:
@@ -398,7 +398,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
         if not go.any():
             continue
         # step with a backtracking line search on the residual 2-norm
-        b.du_prev.copy_from(b.du)
+        b.copy(b.du, b.du_prev)
         b.set_active(go)
         kk.add_clamped(b.d_cell, b.active, b.r, st.max_step_fraction, x, b.du, b.serial)
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du, b.serial)
@@ -729,7 +729,7 @@ def tangent(batch, mask=None) -> np.ndarray:
     factors = {}  # cell -> (K_T, its LU) or None (singular), for the three directions
     for a in range(3):
         relres = np.zeros(b.C)
-        b.dEdir.from_numpy(np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)).astype(b.npf))
+        b.upload(b.dEdir, np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)))
         zero.fill(0)
         b.set_active(mask)
         ks.jacobian_response(b.M, b.d_cell, b.active, b.dEdir, 1, b.e_cnt, b.e_j, b.e_own,

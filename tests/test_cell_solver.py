@@ -246,6 +246,28 @@ def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
     assert np.array_equal(alone.tangent()[0], mixed.tangent()[1]), "tangent depends on the batch"
 
 
+def test_the_batchs_serial_transfers_equal_taichis(ti_runtime):
+    """CellBatch.upload / host / fill / copy (serial kernels on the CPU for per-cell and
+    per-disk arrays) move exactly what from_numpy / to_numpy / fill / copy_from do, for
+    scalar, integer, vector and matrix arrays; a shape they do not cover falls back."""
+    b = batch_of([jammed_hex(4, 4, seed=1), jammed_hex(4, 4, seed=2)])
+    rng = np.random.default_rng(0)
+    for arr, shape in ((b.shift, (2,)), (b.active, (2,)), (b.fire_coef, (2, 3)),
+                       (b.bicg_state, (2, 6)), (b.fire_count, (2, 3)), (b.dE, (2, 2, 2)),
+                       (b.du, (b.n, 3))):
+        vals = rng.uniform(-5, 5, shape)
+        b.upload(arr, vals)
+        ref = vals.astype(arr.to_numpy().dtype)
+        assert np.array_equal(arr.to_numpy(), ref), arr
+        assert np.array_equal(b.host(arr), ref) and b.host(arr).dtype == ref.dtype, arr
+    b.fill(b.shift, 0.25)
+    assert np.all(b.shift.to_numpy() == 0.25)
+    b.copy(b.du, b.du_prev)
+    assert np.array_equal(b.du_prev.to_numpy(), b.du.to_numpy())
+    with pytest.raises(Exception):
+        b.upload(b.shift, np.zeros(3))  # a wrong shape is Taichi's error, not a silent copy
+
+
 def test_serial_and_parallel_loops_give_the_same_bits(ti_runtime):
     """A small batch runs its loops serialized on the CPU, a big one in parallel
     (backend.serial_launches). No kernel sums across threads, so both modes give the same
