@@ -526,11 +526,12 @@ class CellBatch:
     def host(self, arr) -> np.ndarray:
         """A copy of the Taichi array ``arr`` as a NumPy array (``arr.to_numpy()``).
 
-        On the CPU backend a scalar array of 1 or 2 dimensions, and a vector or matrix
-        array of one index, is copied by a kernel that writes straight into a new NumPy
-        array: ``to_numpy`` allocates through Taichi and launches a parallel copy, ~160 us
-        for a small array against ~35 us (docs/cell_solver.md, "Serial launches of small
-        batches"), milliseconds when the cores are busy. Same values.
+        On the CPU backend a scalar array of 1 or 2 dimensions (in a serial batch also a
+        vector or matrix array of one index) is copied by a kernel that writes straight
+        into a new NumPy array: ``to_numpy`` allocates through Taichi and launches a
+        parallel copy, ~160 us for a small array against ~35 us (docs/cell_solver.md,
+        "Serial launches of small batches"), milliseconds when the cores are busy. Same
+        values.
         """
         if self.runtime.on_cpu:
             dt = to_numpy_type(arr.dtype)
@@ -538,6 +539,8 @@ class CellBatch:
                 out = np.empty(arr.shape, dtype=dt)
                 (kst.copy_1d if len(arr.shape) == 1 else kst.copy_2d)(arr, out, self.serial)
                 return out
+        if self.serial:
+            dt = to_numpy_type(arr.dtype)
             if isinstance(arr, VectorNdarray) and len(arr.shape) == 1:
                 out = np.empty(arr.shape + (arr.n,), dtype=dt)
                 kst.store_vec(arr, out, arr.n, self.serial)
@@ -549,12 +552,13 @@ class CellBatch:
         return arr.to_numpy()
 
     def upload(self, arr, values) -> None:
-        """``arr.from_numpy(values)``, by a serial kernel on the CPU backend for 1-D and 2-D
-        scalar arrays and for vector and matrix arrays of one index (the per-cell ones):
+        """``arr.from_numpy(values)``, by a serial kernel in a serial batch (:attr:`serial`:
+        small, on the CPU) for 1-D and 2-D scalar arrays and for vector and matrix arrays
+        of one index (the per-cell ones):
         ``from_numpy`` launches a parallel copy, which waits for the thread pool (up to
         milliseconds for a few bytes when the cores are busy). Same values."""
         v = np.ascontiguousarray(values, dtype=to_numpy_type(arr.dtype))
-        if self.runtime.on_cpu:
+        if self.serial:
             if isinstance(arr, ScalarNdarray) and v.ndim in (1, 2) and v.shape == arr.shape:
                 (kst.copy_1d if v.ndim == 1 else kst.copy_2d)(v, arr, self.serial)
                 return
@@ -567,19 +571,19 @@ class CellBatch:
         arr.from_numpy(v)
 
     def fill(self, arr, value) -> None:
-        """``arr.fill(value)``, by a serial kernel on the CPU for a 1-D float array (as
-        :meth:`upload`)."""
-        if (self.runtime.on_cpu and isinstance(arr, ScalarNdarray) and len(arr.shape) == 1
+        """``arr.fill(value)``, by a serial kernel in a serial batch for a 1-D float array
+        (as :meth:`upload`)."""
+        if (self.serial and isinstance(arr, ScalarNdarray) and len(arr.shape) == 1
                 and arr.dtype in (ti.f32, ti.f64)):
             kst.fill_1d(arr, float(value), self.serial)
         else:
             arr.fill(value)
 
     def copy(self, src, dst) -> None:
-        """``dst.copy_from(src)`` (same shape and type), serial on the CPU where the batch
-        is (:attr:`serial`)."""
-        if self.runtime.on_cpu and len(src.shape) == 1:
-            kst.copy_1d(src, dst, self.serial)
+        """``dst.copy_from(src)`` (same shape and type), by a serial kernel in a serial
+        batch."""
+        if self.serial and len(src.shape) == 1:
+            kst.copy_1d(src, dst, True)
         else:
             dst.copy_from(src)
 
