@@ -22,7 +22,7 @@ g > 0`` a correction is shortened, before it is tried, so that no Gauss-point st
 increment of the step exceeds a radius, first g times the largest of the predictor's (a trust
 region: a softening tangent's correction can be many times too long); the radius widens
 while iterates on it have a state and the corrections point out, and stops widening at the
-first failed trial beyond it. A
+first failed trial of the step, which then fixes it at the halved iterate. A
 :class:`~macro.material.MaterialFailure`, a singular committed tangent too, a non-finite
 value or ``max_iter`` iterations end the step with
 ``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
@@ -52,7 +52,7 @@ TRUST_PINNED = 1e-3
 # correction points out of it widens the radius by this factor (the standard expansion of a
 # trust region whose step was accepted on its boundary): the answer of a localising step can
 # lie beyond any fixed multiple of the predictor's strain (the full biaxial's step 17 failed
-# at its bisection floor on a fixed radius of 2x). A failed trial beyond the radius (see
+# at its bisection floor on a fixed radius of 2x). A failed trial (halved away by
 # ``backtracks``) fixes the radius at the halved iterate for the rest of the step.
 TRUST_GROWTH = 2.0
 
@@ -261,9 +261,10 @@ def solve_step(
         many times the largest component of the predictor's; 0 leaves corrections alone.
         Near the solution corrections are small, so it does not slow convergence there. An
         iterate on the radius whose correction points out of it widens the radius by
-        ``TRUST_GROWTH`` (once per iteration), until a trial beyond the radius fails (a
+        ``TRUST_GROWTH`` (once per iteration), until a trial fails (a
         :class:`~macro.material.MaterialFailure` halved away by ``backtracks``): from then
-        on the radius stays at the halved iterate, and an iterate on it whose correction
+        on the radius stays at (at most) the halved iterate's largest step strain, and an
+        iterate on it whose correction
         points out (a scale below ``TRUST_PINNED``) ends the step (``converged=False``).
 
     Returns
