@@ -264,8 +264,8 @@ def solve_step(
         ``TRUST_GROWTH`` (once per iteration), until a trial fails (a
         :class:`~macro.material.MaterialFailure` halved away by ``backtracks``): from then
         on the radius stays at (at most) the halved iterate's largest step strain, and an
-        iterate on it whose correction
-        points out (a scale below ``TRUST_PINNED``) ends the step (``converged=False``).
+        iterate on it whose correction points out (a scale below ``TRUST_PINNED``) ends
+        the step (``converged=False``).
 
     Returns
     -------
