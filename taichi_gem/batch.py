@@ -203,7 +203,7 @@ class CellBatch:
         self.bicg_conv = _sca(C, ti.i32)
         self.bicg_iters = _sca(C, ti.i32)
         self.fire_coef = _vec(C, 3, f)  # FIRE per-cell (a, b, dt); fire_steps: (dt, alpha, -)
-        self.fire_count = ti.Vector.ndarray(3, ti.i32, shape=C)  # fire_steps: (n_pos, steps, cap)
+        self._fire_count = None  # fire_steps: (n_pos, steps, cap), see fire_counters
         self.shift.fill(0)
         self.drift = _sca(C, f)
         self.sigma = _mat(C, 2, 2, f)
@@ -550,6 +550,16 @@ class CellBatch:
                 kst.store_mat(arr, out, arr.n, arr.m, self.serial)
                 return out
         return arr.to_numpy()
+
+    def fire_counters(self):
+        """The (C,) int vector array (n_pos, steps, cap) of ``kernels_relax.fire_steps``,
+        allocated on first use: only relaxing batches need it, and allocated with the
+        others it measured 5-20 % slower 512-cell solves in four alternating pairs, equal
+        when allocated late (2026-12-18; a memory-layout effect on kernels that do not
+        touch it, not understood)."""
+        if self._fire_count is None:
+            self._fire_count = ti.Vector.ndarray(3, ti.i32, shape=self.C)
+        return self._fire_count
 
     def upload(self, arr, values) -> None:
         """``arr.from_numpy(values)``, by a serial kernel in a serial batch (:attr:`serial`:

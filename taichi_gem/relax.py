@@ -114,7 +114,8 @@ def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
     b.upload(b.fire_coef, np.tile(np.array([DT0, ALPHA0, 0.0]), (C, 1)))
     count = np.zeros((C, 3), dtype=np.int32)
     count[:, 2] = np.minimum(cap, np.iinfo(np.int32).max)
-    b.upload(b.fire_count, count)
+    counters = b.fire_counters()
+    b.upload(counters, count)
     steps = np.zeros(C, dtype=np.int64)
     for k in range(0, int(cap[act].max()), CHECK_EVERY):
         act &= steps < cap
@@ -132,11 +133,11 @@ def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
             solver.prepare_operators(b, act, shift=0.0)
         b.set_active(act)
         kr.fire_steps(CHECK_EVERY, N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA, DT_MAX,
-                      st.max_step_fraction, b.d0, b.nd, b.active, b.fire_coef, b.fire_count,
+                      st.max_step_fraction, b.d0, b.nd, b.active, b.fire_coef, counters,
                       b.Minv, b.res, b.fire_v, b.work["z"], b.r, b.s, b.du, b.H0, b.dE, b.kn,
                       b.kt, b.mu, b.e_cnt, b.e_j, b.e_k, b.e_own, b.e_mate, b.T0, b.bond0,
                       b.cnf, b.ctf, b.dref, b.N, b.T, b.status, b.bond, b.nvec, b.dist, b.lvec,
                       b.l0vec, b.features.bonds, b.serial)
-        steps = b.host(b.fire_count)[:, 1].astype(np.int64)
+        steps = b.host(counters)[:, 1].astype(np.int64)
     solver._ratios(b, np.asarray(cells, dtype=bool))
     return steps

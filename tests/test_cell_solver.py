@@ -253,7 +253,7 @@ def test_the_batchs_serial_transfers_equal_taichis(ti_runtime):
     b = batch_of([jammed_hex(4, 4, seed=1), jammed_hex(4, 4, seed=2)])
     rng = np.random.default_rng(0)
     for arr, shape in ((b.shift, (2,)), (b.active, (2,)), (b.fire_coef, (2, 3)),
-                       (b.bicg_state, (2, 6)), (b.fire_count, (2, 3)), (b.dE, (2, 2, 2)),
+                       (b.bicg_state, (2, 6)), (b.fire_counters(), (2, 3)), (b.dE, (2, 2, 2)),
                        (b.du, (b.n, 3))):
         vals = rng.uniform(-5, 5, shape)
         b.upload(arr, vals)
