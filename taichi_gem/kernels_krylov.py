@@ -108,6 +108,22 @@ def _div(a, b):
     return a / b if b != 0.0 else 0.0
 
 
+@ti.func
+def _bicg_start(c, d0: ti.template(), nd: ti.template(), b: ti.template(), x: ti.template(),
+                r: ti.template(), rhat: ti.template(), p: ti.template(), v: ti.template()):
+    """Cell c: x = 0, r = rhat = b, p = v = 0; returns |b|^2 (summed in disk order)."""
+    bb = 0.0
+    for i in range(d0[c], d0[c] + nd[c]):
+        bi = b[i]
+        x[i] = ti.Vector([0.0, 0.0, 0.0])
+        r[i] = bi
+        rhat[i] = bi
+        p[i] = ti.Vector([0.0, 0.0, 0.0])
+        v[i] = ti.Vector([0.0, 0.0, 0.0])
+        bb += bi.dot(bi)
+    return bb
+
+
 @ti.kernel
 def bicg_init(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
@@ -120,15 +136,7 @@ def bicg_init(
     ti.loop_config(serialize=serial)
     for c in range(d0.shape[0]):
         if active[c] != 0:
-            bb = 0.0
-            for i in range(d0[c], d0[c] + nd[c]):
-                bi = b[i]
-                x[i] = ti.Vector([0.0, 0.0, 0.0])
-                r[i] = bi
-                rhat[i] = bi
-                p[i] = ti.Vector([0.0, 0.0, 0.0])
-                v[i] = ti.Vector([0.0, 0.0, 0.0])
-                bb += bi.dot(bi)
+            bb = _bicg_start(c, d0, nd, b, x, r, rhat, p, v)
             st[c] = ti.Vector([bb, 1.0, 1.0, 1.0, ti.sqrt(bb), 0.0])
             iters[c] = 0
             conv[c] = 0
@@ -284,15 +292,7 @@ def bicg_kt_cells(
     for c in range(d0.shape[0]):
         if active[c] != 0:
             lo, hi = d0[c], d0[c] + nd[c]
-            bb = 0.0
-            for i in range(lo, hi):
-                bi = b[i]
-                x[i] = ti.Vector([0.0, 0.0, 0.0])
-                r[i] = bi
-                rhat[i] = bi
-                p[i] = ti.Vector([0.0, 0.0, 0.0])
-                v[i] = ti.Vector([0.0, 0.0, 0.0])
-                bb += bi.dot(bi)
+            bb = _bicg_start(c, d0, nd, b, x, r, rhat, p, v)
             rho, rho_prev, alpha, omega, bn, relres = bb, 1.0, 1.0, 1.0, ti.sqrt(bb), 0.0
             ok, go, its = 0, 1, 0
             if bb == 0.0:

@@ -65,16 +65,9 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
         if not act.any():
             break
         if k % CHECK_EVERY == 0:
-            ratio, bad = solver._ratios(b, act)
-            act &= ~bad & (ratio > target)
+            act = _check(b, act, target, k)
             if not act.any():
                 break
-            if k > 0:
-                stale = solver.lists_stale(b, act)
-                if stale.any():
-                    solver.rebuild_neighbours(b, stale)
-                    solver.update_contacts(b, stale)
-                solver.prepare_operators(b, act, shift=0.0)
         b.set_active(act)
         kr.fire_power(b.d0, b.nd, b.active, b.Minv, b.res, v, z, b.fire_sums, b.serial)
         P, vv, zz = b.host(b.fire_sums).astype(np.float64).T
@@ -103,6 +96,23 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
     return steps
 
 
+def _check(b, act, target, k) -> np.ndarray:
+    """The check every CHECK_EVERY steps (step k): the cells still above ``target`` (and
+    finite) stay active; after the first, stale neighbour lists are rebuilt and the
+    operators (the FIRE mass) prepared again for them."""
+    from taichi_gem import solver
+
+    ratio, bad = solver._ratios(b, act)
+    act = act & ~bad & (ratio > target)
+    if act.any() and k > 0:
+        stale = solver.lists_stale(b, act)
+        if stale.any():
+            solver.rebuild_neighbours(b, stale)
+            solver.update_contacts(b, stale)
+        solver.prepare_operators(b, act, shift=0.0)
+    return act
+
+
 def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
     """The loop of :func:`relax` with the CHECK_EVERY steps between two checks of a cell
     in one launch (kernels_relax.fire_steps, each cell in one thread): the same steps,
@@ -121,16 +131,9 @@ def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
         act &= steps < cap
         if not act.any():
             break
-        ratio, bad = solver._ratios(b, act)
-        act &= ~bad & (ratio > target)
+        act = _check(b, act, target, k)
         if not act.any():
             break
-        if k > 0:
-            stale = solver.lists_stale(b, act)
-            if stale.any():
-                solver.rebuild_neighbours(b, stale)
-                solver.update_contacts(b, stale)
-            solver.prepare_operators(b, act, shift=0.0)
         b.set_active(act)
         kr.fire_steps(CHECK_EVERY, N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA, DT_MAX,
                       st.max_step_fraction, b.d0, b.nd, b.active, b.fire_coef, counters,
