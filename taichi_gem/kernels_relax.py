@@ -1,4 +1,6 @@
-"""Fused kernels of the FIRE relaxation (taichi_gem/relax.py): two launches per step.
+"""Fused kernels of the FIRE relaxation (taichi_gem/relax.py): two launches per step
+(``fire_power``, ``fire_move``), or, per cell in one thread (``backend.cell_loops``), up to
+n whole steps in one launch (``fire_steps``).
 
 Per cell c (active): z_i = Minv_i r_i (acceleration with the block-Jacobi mass),
 P = sum v_i . r_i, |v|^2, |z|^2 (per-cell serial sums in disk order: deterministic and

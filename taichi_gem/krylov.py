@@ -131,9 +131,11 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero).
 
     ``op`` must be the exact Jacobian (kind 'KT', the only non-symmetric operator): its
-    matvec is fused into the iteration. The per-cell scalars live on the device
-    (:func:`kernels_krylov.bicg_init`, ``bicg_kt_first``, ``bicg_kt_second``): two launches
-    per iteration; the host polls only the cells' active flags.
+    matvec is fused into the iteration. With ``backend.cell_loops()`` (the CPU) each
+    cell's whole solve runs in one thread, one launch in all
+    (:func:`kernels_krylov.bicg_kt_cells`); otherwise the per-cell scalars live on the
+    device (``bicg_init``, ``bicg_kt_first``, ``bicg_kt_second``): two launches per
+    iteration, the host polling only the cells' active flags. The same iterates either way.
     """
     if op.kind != "KT":
         raise ValueError(f"bicgstab takes the exact Jacobian (kind 'KT'), got {op.kind!r}")
