@@ -49,6 +49,12 @@ SERIAL_BELOW_DISKS = 50000
 CELL_LOOPS: bool | None = None
 
 
+# Repeated kernel launches skip Taichi's per-call Python argument handling (True; see
+# taichi_gem/launch.py), or go through Taichi every time (False). None: True on the CPU
+# backend. Same compiled code, same bits either way.
+FAST_LAUNCH: bool | None = None
+
+
 def cell_loops() -> bool:
     """Whether iterative loops run per cell in one thread (see :data:`CELL_LOOPS`)."""
     return runtime_info().on_cpu if CELL_LOOPS is None else bool(CELL_LOOPS)

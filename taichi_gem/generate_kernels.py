@@ -54,6 +54,8 @@ or ``fire_step_flat`` (one parallel loop per stage over all disks: for GPUs).
 
 import taichi as ti
 
+from taichi_gem.launch import kernel
+
 #: disks per reduction chunk
 CHUNK = 64
 
@@ -505,7 +507,7 @@ def cell_sum(c, csum: _A, cf: _A, ci: _A, count_iteration: ti.template()):
 
 # ------------------------------------------------------------------ kernels
 
-@ti.kernel
+@kernel
 def prime(
     s: _A, v: _A, f: _A, s0: _A, r: _A, w: _A, fsum: _A, z: _A, nnb: _A, cell_of: _A,
     nbr: _A, bins: _A, bin_n: _A, chunks: _A, csum: _A, cf: _A, ci: _A,
@@ -536,7 +538,7 @@ def prime(
             ci[c, CI_PRIME] = 0
 
 
-@ti.kernel
+@kernel
 def fire_step_flat(
     s: _A, v: _A, f: _A, s0: _A, r: _A, w: _A, fsum: _A, z: _A, nnb: _A, cell_of: _A,
     nbr: _A, bins: _A, bin_n: _A, chunks: _A, csum: _A, cf: _A, ci: _A, prm: _A,
@@ -562,7 +564,7 @@ def fire_step_flat(
         cell_sum(c, csum, cf, ci, True)
 
 
-@ti.kernel
+@kernel
 def fire_steps_cells(
     n_steps: ti.i32, n_workers: ti.i32, next_cell: _A,
     s: _A, v: _A, f: _A, s0: _A, r: _A, w: _A, fsum: _A, z: _A, nnb: _A, cell_of: _A,

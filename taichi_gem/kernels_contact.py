@@ -16,6 +16,7 @@ Generalized displacement per disk: (u1, u2, r*omega) (mm); generalized force per
 import taichi as ti
 
 from taichi_gem.contact_law import OPEN, SLIP, contact_law
+from taichi_gem.launch import kernel
 
 BOND_NONE, BOND_HOLDS, BOND_BROKEN_TENSION, BOND_BROKEN_SHEAR = 0, 1, 2, 3
 
@@ -69,7 +70,7 @@ def contact_entry(e, i, c, r: ti.template(), s: ti.template(), du: ti.template()
     l0vec[e] = l0
 
 
-@ti.kernel
+@kernel
 def update_contacts(
     M: ti.i32, d_cell: ti.types.ndarray(), r: ti.types.ndarray(), s: ti.types.ndarray(),
     du: ti.types.ndarray(), H0: ti.types.ndarray(), dE: ti.types.ndarray(),
@@ -126,7 +127,7 @@ def disk_out_of_balance(i, e_cnt: ti.template(), e_own: ti.template(), e_mate: t
     return acc
 
 
-@ti.kernel
+@kernel
 def disk_residual(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), e_mate: ti.types.ndarray(),
@@ -145,7 +146,7 @@ def disk_residual(
             res[i] = disk_out_of_balance(i, e_cnt, e_own, e_mate, N, T, nvec)
 
 
-@ti.kernel
+@kernel
 def cell_residual_stats(
     M: ti.i32, d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_own: ti.types.ndarray(), status: ti.types.ndarray(),
@@ -180,7 +181,7 @@ def cell_residual_stats(
             nonfinite[c] = bad
 
 
-@ti.kernel
+@kernel
 def cell_stress_fabric(
     M: ti.i32, d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(),

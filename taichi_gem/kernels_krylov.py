@@ -9,8 +9,10 @@ independent of the other cells); updates are parallel over disks. Cells whose
 
 import taichi as ti
 
+from taichi_gem.launch import kernel
 
-@ti.kernel
+
+@kernel
 def cell_dot(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     a: ti.types.ndarray(), b: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template(),
@@ -25,7 +27,7 @@ def cell_dot(
             out[c] = acc
 
 
-@ti.kernel
+@kernel
 def lincomb(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     alpha: ti.types.ndarray(), x: ti.types.ndarray(),
@@ -39,7 +41,7 @@ def lincomb(
             out[i] = alpha[c] * x[i] + beta[c] * y[i]
 
 
-@ti.kernel
+@kernel
 def precondition(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), Minv: ti.types.ndarray(),
     r: ti.types.ndarray(), z: ti.types.ndarray(), serial: ti.template(),
@@ -62,7 +64,7 @@ def subtract_mean_translation(c, d0: ti.template(), nd: ti.template(), v: ti.tem
         v[i] -= ti.Vector([m[0], m[1], 0.0])
 
 
-@ti.kernel
+@kernel
 def remove_mean_translation(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     v: ti.types.ndarray(), serial: ti.template(),
@@ -85,7 +87,7 @@ def clamped(step, cap):
     return ti.Vector([st * step[0], st * step[1], sw * step[2]])
 
 
-@ti.kernel
+@kernel
 def add_clamped(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), r: ti.types.ndarray(),
     frac: float, dx: ti.types.ndarray(), du: ti.types.ndarray(), serial: ti.template(),
@@ -124,7 +126,7 @@ def _bicg_start(c, d0: ti.template(), nd: ti.template(), b: ti.template(), x: ti
     return bb
 
 
-@ti.kernel
+@kernel
 def bicg_init(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     b: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
@@ -164,7 +166,7 @@ def _kt_row(i, c, kn: ti.template(), reg, shift: ti.template(), e_cnt: ti.templa
     return acc
 
 
-@ti.kernel
+@kernel
 def bicg_kt_first(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
     active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
@@ -216,7 +218,7 @@ def bicg_kt_first(
                 active[c] = 0  # breakdown
 
 
-@ti.kernel
+@kernel
 def bicg_kt_second(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
     active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
@@ -273,7 +275,7 @@ def bicg_kt_second(
 # thread per cell would leave the device idle (krylov.bicgstab picks the form).
 
 
-@ti.kernel
+@kernel
 def bicg_kt_cells(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     rtol: float, maxit: int, st: ti.types.ndarray(),

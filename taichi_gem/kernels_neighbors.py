@@ -15,6 +15,8 @@ nb_a = floor(width_a / cutoff) (width_a the distance between the cell's faces), 
 
 import taichi as ti
 
+from taichi_gem.launch import kernel
+
 ERR_OVERFLOW = 1  # more than M neighbours for some disk
 ERR_NO_MATE = 2  # neighbour relation not symmetric (should not happen)
 ERR_LOST_CONTACT = 4  # a bonded or loaded contact fell out of the list
@@ -26,7 +28,7 @@ ERR_LOOSE = 128  # accepted at tol_stall after a stall (not an error: a flag)
 ERR_ABANDONED = 256  # left unsolved: more cells of its trial had failed than it may lose (host)
 
 
-@ti.kernel
+@kernel
 def effective_fractional(
     d_cell: ti.types.ndarray(), s: ti.types.ndarray(), du: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(), active: ti.types.ndarray(),
@@ -41,7 +43,7 @@ def effective_fractional(
             s_eff[i] = s[i] + Hp.inverse() @ ti.Vector([du[i][0], du[i][1]])
 
 
-@ti.kernel
+@kernel
 def bin_count(
     d_cell: ti.types.ndarray(), s_eff: ti.types.ndarray(), active: ti.types.ndarray(),
     nbx: ti.types.ndarray(), nby: ti.types.ndarray(), b0: ti.types.ndarray(),
@@ -60,7 +62,7 @@ def bin_count(
             ti.atomic_add(bin_cnt[b], 1)
 
 
-@ti.kernel
+@kernel
 def bin_scan(
     b0: ti.types.ndarray(), nbx: ti.types.ndarray(), nby: ti.types.ndarray(),
     active: ti.types.ndarray(), bin_cnt: ti.types.ndarray(), bin_start: ti.types.ndarray(),
@@ -77,7 +79,7 @@ def bin_scan(
                 run += bin_cnt[b]
 
 
-@ti.kernel
+@kernel
 def bin_fill_items(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), bin_of: ti.types.ndarray(),
     bin_start: ti.types.ndarray(), bin_fill: ti.types.ndarray(), items: ti.types.ndarray(),
@@ -92,7 +94,7 @@ def bin_fill_items(
             items[bin_start[b] + slot] = i
 
 
-@ti.kernel
+@kernel
 def bin_sort(
     b0: ti.types.ndarray(), nbx: ti.types.ndarray(), nby: ti.types.ndarray(),
     active: ti.types.ndarray(), bin_cnt: ti.types.ndarray(), bin_start: ti.types.ndarray(),
@@ -113,7 +115,7 @@ def bin_sort(
                     items[p + 1] = key
 
 
-@ti.kernel
+@kernel
 def find_neighbours(
     M: ti.i32, d_cell: ti.types.ndarray(), r: ti.types.ndarray(), s_eff: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(), skin: ti.types.ndarray(),
@@ -175,7 +177,7 @@ def find_neighbours(
             e_cnt[i] = cnt
 
 
-@ti.kernel
+@kernel
 def find_mates(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_k: ti.types.ndarray(),
@@ -200,7 +202,7 @@ def find_mates(
                     ti.atomic_or(err[c], ERR_NO_MATE)
 
 
-@ti.kernel
+@kernel
 def transfer_history(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     o_cnt: ti.types.ndarray(), o_j: ti.types.ndarray(), o_k: ti.types.ndarray(),
@@ -255,7 +257,7 @@ def transfer_history(
                         ti.atomic_or(err[c], ERR_LOST_CONTACT)
 
 
-@ti.kernel
+@kernel
 def drift_since_build(
     d_cell: ti.types.ndarray(), s_eff: ti.types.ndarray(), s_build: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(), active: ti.types.ndarray(),

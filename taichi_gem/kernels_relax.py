@@ -14,6 +14,7 @@ import taichi as ti
 
 from taichi_gem.kernels_contact import contact_entry, disk_out_of_balance
 from taichi_gem.kernels_krylov import clamped, subtract_mean_translation
+from taichi_gem.launch import kernel
 
 
 @ti.func
@@ -41,7 +42,7 @@ def _move(i, a, b, dt, z: ti.template(), r: ti.template(), frac, v: ti.template(
     du[i] += clamped(dt * vi, frac * r[i])
 
 
-@ti.kernel
+@kernel
 def fire_power(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     Minv: ti.types.ndarray(), res: ti.types.ndarray(), v: ti.types.ndarray(),
@@ -55,7 +56,7 @@ def fire_power(
             out[c] = ti.Vector([P, vv, zz])
 
 
-@ti.kernel
+@kernel
 def fire_move(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), coef: ti.types.ndarray(),
     z: ti.types.ndarray(), r: ti.types.ndarray(), frac: float, v: ti.types.ndarray(),
@@ -77,7 +78,7 @@ def fire_move(
 # remove_mean_translation, update_contacts, disk_residual), in the same order.
 
 
-@ti.kernel
+@kernel
 def fire_steps(
     n_steps: ti.i32, n_min: ti.i32, f_inc: float, f_dec: float, alpha0: float,
     f_alpha: float, dt_max: float, frac: float,

@@ -3,9 +3,10 @@
 
 import taichi as ti
 
+from taichi_gem.launch import kernel
 
 
-@ti.kernel
+@kernel
 def commit_disks(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(), r: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(), s: ti.types.ndarray(),
@@ -32,7 +33,7 @@ def commit_disks(
                         bond0[e] = bond[e]
 
 
-@ti.kernel
+@kernel
 def zero_trial(
     d_cell: ti.types.ndarray(), active: ti.types.ndarray(), du: ti.types.ndarray(),
     serial: ti.template(),
@@ -44,7 +45,7 @@ def zero_trial(
             du[i] = ti.Vector([0.0, 0.0, 0.0])
 
 
-@ti.kernel
+@kernel
 def bond_contacts(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(), r: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), e_own: ti.types.ndarray(),
@@ -75,7 +76,7 @@ def bond_contacts(
                         dref[e] = delta if zero_at_bonding != 0 else 0.0
 
 
-@ti.kernel
+@kernel
 def copy_1d(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=1), serial: ti.template()):
     """dst = src, element by element (dst a host NumPy array on the CPU: written in place)."""
     ti.loop_config(serialize=serial)
@@ -83,7 +84,7 @@ def copy_1d(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=1), serial
         dst[i] = src[i]
 
 
-@ti.kernel
+@kernel
 def copy_2d(src: ti.types.ndarray(ndim=2), dst: ti.types.ndarray(ndim=2), serial: ti.template()):
     """dst = src for 2-D scalar arrays (see :func:`copy_1d`)."""
     ti.loop_config(serialize=serial)
@@ -91,7 +92,7 @@ def copy_2d(src: ti.types.ndarray(ndim=2), dst: ti.types.ndarray(ndim=2), serial
         dst[i, j] = src[i, j]
 
 
-@ti.kernel
+@kernel
 def load_vec(src: ti.types.ndarray(ndim=2), dst: ti.types.ndarray(ndim=1), n: ti.template(),
              serial: ti.template()):
     """dst[i] = src[i, :n] for a vector ndarray dst from a host (C, n) array."""
@@ -101,7 +102,7 @@ def load_vec(src: ti.types.ndarray(ndim=2), dst: ti.types.ndarray(ndim=1), n: ti
             dst[i][k] = src[i, k]
 
 
-@ti.kernel
+@kernel
 def load_mat(src: ti.types.ndarray(ndim=3), dst: ti.types.ndarray(ndim=1), n: ti.template(),
              m: ti.template(), serial: ti.template()):
     """dst[i] = src[i] for a matrix ndarray dst from a host (C, n, m) array."""
@@ -112,7 +113,7 @@ def load_mat(src: ti.types.ndarray(ndim=3), dst: ti.types.ndarray(ndim=1), n: ti
                 dst[i][a, b] = src[i, a, b]
 
 
-@ti.kernel
+@kernel
 def fill_1d(dst: ti.types.ndarray(ndim=1), value: ti.f64, serial: ti.template()):
     """dst[:] = value for a 1-D scalar ndarray."""
     ti.loop_config(serialize=serial)
@@ -120,7 +121,7 @@ def fill_1d(dst: ti.types.ndarray(ndim=1), value: ti.f64, serial: ti.template())
         dst[i] = value
 
 
-@ti.kernel
+@kernel
 def store_vec(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=2), n: ti.template(),
               serial: ti.template()):
     """dst[i, :n] = src[i]: a vector ndarray into a host (C, n) array."""
@@ -130,7 +131,7 @@ def store_vec(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=2), n: t
             dst[i, k] = src[i][k]
 
 
-@ti.kernel
+@kernel
 def store_mat(src: ti.types.ndarray(ndim=1), dst: ti.types.ndarray(ndim=3), n: ti.template(),
               m: ti.template(), serial: ti.template()):
     """dst[i] = src[i]: a matrix ndarray into a host (C, n, m) array."""

@@ -26,6 +26,7 @@ import taichi as ti
 
 from taichi_gem.contact_law import BONDED, OPEN, SLIP, STICK
 from taichi_gem.kernels_contact import contact_force
+from taichi_gem.launch import kernel
 
 
 @ti.func
@@ -34,7 +35,7 @@ def ks_tangential(st, kt, slip_factor):
     return kt if (st == STICK or st == BONDED) else slip_factor * kt
 
 
-@ti.kernel
+@kernel
 def gather_apply(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), reg: float,
@@ -57,7 +58,7 @@ def gather_apply(
             y[i] = acc
 
 
-@ti.kernel
+@kernel
 def jacobian_response(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     dEdir: ti.types.ndarray(), use_dE: ti.i32,
@@ -82,7 +83,7 @@ def jacobian_response(
                     qc[e] = kt_J[e] @ ti.Vector([dl[0], dl[1], v[i][2] + v[j][2]])
 
 
-@ti.kernel
+@kernel
 def cell_stress_linear(
     M: ti.i32, d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
     H0: ti.types.ndarray(), dE: ti.types.ndarray(), dEdir: ti.types.ndarray(),
@@ -157,7 +158,7 @@ def exact_block(st, Nc, Tc, d, n, l, l0, kn, kt, mu, slip_reg):
                              [ddl[0], ddl[1], ddw]])
 
 
-@ti.kernel
+@kernel
 def operator_coefficients(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), kt: ti.types.ndarray(), mu: ti.types.ndarray(),
@@ -208,7 +209,7 @@ def operator_coefficients(
             Minv[i] = B.inverse()
 
 
-@ti.kernel
+@kernel
 def apply_ks(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
@@ -237,7 +238,7 @@ def apply_ks(
             y[i] = acc
 
 
-@ti.kernel
+@kernel
 def apply_kt(
     M: ti.i32, d_cell: ti.types.ndarray(), active: ti.types.ndarray(),
     kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
