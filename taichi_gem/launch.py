@@ -10,10 +10,12 @@ path was a third of the wall time of the full biaxial run (py-spy, 2026-12-18).
 :func:`kernel` is ``ti.kernel`` plus a cache: the first call with a given set of
 argument *identities* (a Taichi ndarray by its object, a NumPy array by its dtype and
 number of dimensions, a template argument by its value) goes through Taichi, which compiles and runs
-it; the cache then keeps the compiled kernel and its argument plan, and later calls with
-the same identities build the launch context directly (one C++ call per argument) and
-launch it. The same compiled code runs on the same data: the same bits (tested). An
-entry holding a Taichi ndarray is dropped when that ndarray is collected.
+it; the cache then keeps the compiled kernel and a launch context with every Taichi ndarray
+already set (by its host memory, as an external array: the CPU backend passes both the
+same way), and later calls with the same identities only set their scalars and NumPy
+arrays and launch it. The same compiled code runs on the same data: the same bits
+(tested). An entry holding a Taichi ndarray is dropped when that ndarray is collected,
+before its memory could be reused.
 
 Only on the CPU backend (:data:`taichi_gem.backend.FAST_LAUNCH`); elsewhere, for keyword
 calls, and for arguments the plan does not know, the call goes to Taichi unchanged.
@@ -65,7 +67,7 @@ def _forget(aid: int) -> None:
 class _Entry:
     """One compiled instance with its argument plan and the arrays it was built on."""
 
-    __slots__ = ("t_kernel", "ckd", "launch", "nd", "np_idx", "scal", "ids")
+    __slots__ = ("ctx", "ckd", "launch", "np_idx", "scal", "ids")
 
 
 class FastKernel:
@@ -121,9 +123,7 @@ class FastKernel:
             self.wrapped(*args)  # compiles if needed, and runs
             self._store(key, args, prog)
             return None
-        ctx = e.t_kernel.make_launch_context()
-        for ind, arr in e.nd:
-            ctx.set_arg_ndarray(ind, arr)
+        ctx = e.ctx
         for ind, i in e.np_idx:
             a = args[i]
             ctx.set_arg_external_array_with_shape(ind, a.ctypes.data, a.nbytes, a.shape, 0)
@@ -142,10 +142,11 @@ class FastKernel:
         if self.primal.return_type is not None or getattr(self.primal, "has_print", False):
             return
         e = _Entry()
-        e.t_kernel = self.primal.compiled_kernels[self.primal.ensure_compiled(*args)]
-        e.ckd = prog.compile_kernel(prog.config(), prog.get_device_caps(), e.t_kernel)
+        t_kernel = self.primal.compiled_kernels[self.primal.ensure_compiled(*args)]
+        e.ckd = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
         e.launch = prog.launch_kernel
-        e.nd, e.np_idx, e.scal, ids = [], [], [], set()
+        e.ctx = t_kernel.make_launch_context()
+        e.np_idx, e.scal, ids = [], [], set()
         slot = 0
         for i, (a, kind) in enumerate(zip(args, self.kinds)):
             if kind == _TEMPLATE:
@@ -156,7 +157,11 @@ class FastKernel:
                 if type(a) is np.ndarray:
                     e.np_idx.append((ind, i))
                 elif isinstance(a, Ndarray) and a.grad is None:
-                    e.nd.append((ind, a.arr))
+                    # its host memory, set once: the context is reused as it stands
+                    arr = a.arr
+                    e.ctx.set_arg_external_array_with_shape(
+                        ind, prog.get_ndarray_data_ptr_as_int(arr),
+                        arr.nelement() * arr.element_size(), list(a.shape), 0)
                     ids.add(id(a))
                 else:
                     return  # another array type: Taichi's path
