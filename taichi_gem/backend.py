@@ -49,9 +49,9 @@ SERIAL_BELOW_DISKS = 50000
 CELL_LOOPS: bool | None = None
 
 
-# Repeated kernel launches skip Taichi's per-call Python argument handling (True; see
-# taichi_gem/launch.py), or go through Taichi every time (False). None: True on the CPU
-# backend. Same compiled code, same bits either way.
+# Repeated kernel launches skip Taichi's per-call Python argument handling (None or True;
+# see taichi_gem/launch.py), or go through Taichi every time (False). CPU backend only.
+# Same compiled code, same bits either way.
 FAST_LAUNCH: bool | None = None
 
 

@@ -17,8 +17,9 @@ arrays and launch it. The same compiled code runs on the same data: the same bit
 (tested). An entry holding a Taichi ndarray is dropped when that ndarray is collected,
 before its memory could be reused.
 
-Only on the CPU backend (:data:`taichi_gem.backend.FAST_LAUNCH`); elsewhere, for keyword
-calls, and for arguments the plan does not know, the call goes to Taichi unchanged.
+Only on the CPU backend (and :data:`taichi_gem.backend.FAST_LAUNCH` switches it off);
+elsewhere, for keyword calls, and for arguments the plan does not know, the call goes to
+Taichi unchanged.
 """
 
 import functools
@@ -48,12 +49,13 @@ def kernel(fn):
 
 
 def enabled() -> bool:
-    """Whether cached launches are in force: :data:`backend.FAST_LAUNCH`, None = on the
-    CPU backend once ``taichi_gem.init`` ran."""
-    if backend.FAST_LAUNCH is not None:
-        return bool(backend.FAST_LAUNCH)
+    """Whether cached launches are in force: on the CPU backend once ``taichi_gem.init``
+    ran, unless :data:`backend.FAST_LAUNCH` is False. Never elsewhere (a GPU's launcher
+    moves external arrays between host and device)."""
     rt = backend._runtime
-    return rt is not None and rt.on_cpu
+    if rt is None or not rt.on_cpu:
+        return False
+    return backend.FAST_LAUNCH is None or bool(backend.FAST_LAUNCH)
 
 
 def _forget(aid: int) -> None:

@@ -12,8 +12,10 @@ import launch_kernels as lk
 
 
 @pytest.fixture
-def counted(monkeypatch):
+def counted(ti_runtime, monkeypatch):
     """Count the calls of each test kernel that go through Taichi's own path."""
+    if not ti_runtime.on_cpu:
+        pytest.skip("cached launches are a CPU-backend path")
     calls = {}
     for k in (lk.axpy_k, lk.scaled_copy):
         k.cache.clear()
