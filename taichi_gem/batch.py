@@ -523,31 +523,36 @@ class CellBatch:
         """(C, 2, 2) fabric tensor P (42) of the trial contacts."""
         return self.host(self.fabric).astype(np.float64)
 
+    def _serial_for(self, arr) -> bool:
+        """Whether a transfer kernel on ``arr`` runs serialized: in a serial batch, and for
+        the per-cell arrays (at most C rows) of any batch, where waking the thread pool
+        costs more than the copy."""
+        return self.serial or arr.shape[0] <= self.C
+
     def host(self, arr) -> np.ndarray:
         """A copy of the Taichi array ``arr`` as a NumPy array (``arr.to_numpy()``).
 
-        On the CPU backend a scalar array of 1 or 2 dimensions (in a serial batch also a
-        vector or matrix array of one index) is copied by a kernel that writes straight
-        into a new NumPy array: ``to_numpy`` allocates through Taichi and launches a
-        parallel copy, ~160 us for a small array against ~35 us (docs/cell_solver.md,
-        "Serial launches of small batches"), milliseconds when the cores are busy. Same
-        values.
+        On the CPU backend a scalar array of 1 or 2 dimensions and a vector or matrix
+        array of one index are copied by a kernel that writes straight into a new NumPy
+        array (serialized for the per-cell arrays, :meth:`_serial_for`): ``to_numpy``
+        allocates through Taichi and launches a parallel copy, ~160 us for a small array
+        against ~35 us (docs/cell_solver.md, "Serial launches of small batches"), and
+        milliseconds when the cores are busy. Same values.
         """
         if self.runtime.on_cpu:
             dt = to_numpy_type(arr.dtype)
+            ser = self._serial_for(arr)
             if isinstance(arr, ScalarNdarray) and len(arr.shape) in (1, 2):
                 out = np.empty(arr.shape, dtype=dt)
-                (kst.copy_1d if len(arr.shape) == 1 else kst.copy_2d)(arr, out, self.serial)
+                (kst.copy_1d if len(arr.shape) == 1 else kst.copy_2d)(arr, out, ser)
                 return out
-        if self.serial:
-            dt = to_numpy_type(arr.dtype)
             if isinstance(arr, VectorNdarray) and len(arr.shape) == 1:
                 out = np.empty(arr.shape + (arr.n,), dtype=dt)
-                kst.store_vec(arr, out, arr.n, self.serial)
+                kst.store_vec(arr, out, arr.n, ser)
                 return out
             if isinstance(arr, MatrixNdarray) and len(arr.shape) == 1:
                 out = np.empty(arr.shape + (arr.n, arr.m), dtype=dt)
-                kst.store_mat(arr, out, arr.n, arr.m, self.serial)
+                kst.store_mat(arr, out, arr.n, arr.m, ser)
                 return out
         return arr.to_numpy()
 
@@ -562,38 +567,39 @@ class CellBatch:
         return self._fire_count
 
     def upload(self, arr, values) -> None:
-        """``arr.from_numpy(values)``, by a serial kernel in a serial batch (:attr:`serial`:
-        small, on the CPU) for 1-D and 2-D scalar arrays and for vector and matrix arrays
-        of one index (the per-cell ones):
-        ``from_numpy`` launches a parallel copy, which waits for the thread pool (up to
-        milliseconds for a few bytes when the cores are busy). Same values."""
+        """``arr.from_numpy(values)``, on the CPU backend by a copy kernel (serialized for
+        the per-cell arrays) for 1-D and 2-D scalar arrays and for vector and matrix arrays
+        of one index: ``from_numpy`` launches a parallel copy through Taichi's Python
+        path, which waits for the thread pool (up to milliseconds for a few bytes when the
+        cores are busy). Same values."""
         v = np.ascontiguousarray(values, dtype=to_numpy_type(arr.dtype))
-        if self.serial:
+        if self.runtime.on_cpu:
+            ser = self._serial_for(arr)
             if isinstance(arr, ScalarNdarray) and v.ndim in (1, 2) and v.shape == arr.shape:
-                (kst.copy_1d if v.ndim == 1 else kst.copy_2d)(v, arr, self.serial)
+                (kst.copy_1d if v.ndim == 1 else kst.copy_2d)(v, arr, ser)
                 return
             if isinstance(arr, VectorNdarray) and v.shape == arr.shape + (arr.n,):
-                kst.load_vec(v, arr, arr.n, self.serial)
+                kst.load_vec(v, arr, arr.n, ser)
                 return
             if isinstance(arr, MatrixNdarray) and v.shape == arr.shape + (arr.n, arr.m):
-                kst.load_mat(v, arr, arr.n, arr.m, self.serial)
+                kst.load_mat(v, arr, arr.n, arr.m, ser)
                 return
         arr.from_numpy(v)
 
     def fill(self, arr, value) -> None:
-        """``arr.fill(value)``, by a serial kernel in a serial batch for a 1-D float array
+        """``arr.fill(value)``, by a copy kernel on the CPU backend for a 1-D float array
         (as :meth:`upload`)."""
-        if (self.serial and isinstance(arr, ScalarNdarray) and len(arr.shape) == 1
+        if (self.runtime.on_cpu and isinstance(arr, ScalarNdarray) and len(arr.shape) == 1
                 and arr.dtype in (ti.f32, ti.f64)):
-            kst.fill_1d(arr, float(value), self.serial)
+            kst.fill_1d(arr, float(value), self._serial_for(arr))
         else:
             arr.fill(value)
 
     def copy(self, src, dst) -> None:
-        """``dst.copy_from(src)`` (same shape and type), by a serial kernel in a serial
-        batch."""
-        if self.serial and len(src.shape) == 1:
-            kst.copy_1d(src, dst, True)
+        """``dst.copy_from(src)`` (same shape and type), by a copy kernel on the CPU
+        backend for 1-D arrays."""
+        if self.runtime.on_cpu and len(src.shape) == 1:
+            kst.copy_1d(src, dst, self._serial_for(src))
         else:
             dst.copy_from(src)
 

@@ -132,9 +132,9 @@ def rebuild_neighbours(batch, mask) -> None:
         b.bin_cnt = ti.ndarray(ti.i32, shape=total)
         b.bin_start = ti.ndarray(ti.i32, shape=total)
         b.bin_fill = ti.ndarray(ti.i32, shape=total)
-    b.nbx.from_numpy(nbx)
-    b.nby.from_numpy(nby)
-    b.b0.from_numpy(b0)
+    b.upload(b.nbx, nbx)
+    b.upload(b.nby, nby)
+    b.upload(b.b0, b0)
     grown = False
     while True:
         old = _snapshot_entries(b)
@@ -182,7 +182,7 @@ def _snapshot_entries(b):
         b._old_M = b.M
     for dst, src in zip(b._old, (b.e_cnt, b.e_j, b.e_k, b.e_own, b.T0, b.bond0, b.cnf,
                                  b.ctf, b.dref)):
-        dst.copy_from(src)
+        b.copy(src, dst)
     return b._old
 
 

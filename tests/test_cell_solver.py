@@ -246,15 +246,21 @@ def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
     assert np.array_equal(alone.tangent()[0], mixed.tangent()[1]), "tangent depends on the batch"
 
 
-def test_the_batchs_serial_transfers_equal_taichis(ti_runtime):
-    """CellBatch.upload / host / fill / copy (serial kernels on the CPU for per-cell and
-    per-disk arrays) move exactly what from_numpy / to_numpy / fill / copy_from do, for
-    scalar, integer, vector and matrix arrays; a shape they do not cover falls back."""
+@pytest.mark.parametrize("serial", [True, False])
+def test_the_batchs_transfers_equal_taichis(ti_runtime, monkeypatch, serial):
+    """CellBatch.upload / host / fill / copy (copy kernels on the CPU, serialized in a
+    serial batch and for the per-cell arrays of any batch) move exactly what from_numpy /
+    to_numpy / fill / copy_from do, for scalar, integer, vector and matrix arrays, in a
+    serial and in a parallel batch; a shape they do not cover falls back."""
+    from taichi_gem import backend
+
+    monkeypatch.setattr(backend, "SERIAL_BELOW_DISKS", 50000 if serial else 0)
     b = batch_of([jammed_hex(4, 4, seed=1), jammed_hex(4, 4, seed=2)])
+    assert b.serial == (serial and ti_runtime.on_cpu)
     rng = np.random.default_rng(0)
     for arr, shape in ((b.shift, (2,)), (b.active, (2,)), (b.fire_coef, (2, 3)),
                        (b.bicg_state, (2, 6)), (b.fire_counters(), (2, 3)), (b.dE, (2, 2, 2)),
-                       (b.du, (b.n, 3))):
+                       (b.du, (b.n, 3)), (b.Minv, (b.n, 3, 3)), (b.r, (b.n,))):
         vals = rng.uniform(-5, 5, shape)
         b.upload(arr, vals)
         ref = vals.astype(arr.to_numpy().dtype)
@@ -262,6 +268,8 @@ def test_the_batchs_serial_transfers_equal_taichis(ti_runtime):
         assert np.array_equal(b.host(arr), ref) and b.host(arr).dtype == ref.dtype, arr
     b.fill(b.shift, 0.25)
     assert np.all(b.shift.to_numpy() == 0.25)
+    b.fill(b.r, -1.5)
+    assert np.all(b.r.to_numpy() == -1.5)
     b.copy(b.du, b.du_prev)
     assert np.array_equal(b.du_prev.to_numpy(), b.du.to_numpy())
     with pytest.raises(Exception):
