@@ -55,6 +55,21 @@ CELL_LOOPS: bool | None = None
 FAST_LAUNCH: bool | None = None
 
 
+# Taichi 1.7's CPU backend hands a parallel range loop to its thread pool in tasks of at
+# least 512 iterations, so a loop over the cells of a batch (512 or fewer) ran on one
+# thread whatever its work (measured: cpu time = wall time; 1024 iterations used both
+# cores). A per-cell loop therefore runs over CELL_SPREAD slots per cell on the CPU, the
+# first slot of each doing the cell: one cell per task (more in big batches), handed to
+# the threads as they free up. Same arithmetic per cell, so the same bits.
+CELL_SPREAD = 512
+
+
+def cell_spread(serial) -> int:
+    """Loop slots per cell of a per-cell kernel loop (compile time): CELL_SPREAD on the
+    CPU backend, 1 in a serial batch and off the CPU (a GPU runs a thread per slot)."""
+    return 1 if serial or not runtime_info().on_cpu else CELL_SPREAD
+
+
 def cell_loops() -> bool:
     """Whether iterative loops run per cell in one thread (see :data:`CELL_LOOPS`)."""
     return runtime_info().on_cpu if CELL_LOOPS is None else bool(CELL_LOOPS)

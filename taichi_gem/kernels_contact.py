@@ -15,6 +15,7 @@ Generalized displacement per disk: (u1, u2, r*omega) (mm); generalized force per
 
 import taichi as ti
 
+from taichi_gem.backend import cell_spread
 from taichi_gem.contact_law import OPEN, SLIP, contact_law
 from taichi_gem.launch import kernel
 
@@ -156,9 +157,11 @@ def cell_residual_stats(
 ):
     """Per cell: largest disk residual |(F1, F2, M/r)| (N), its 2-norm over the disks (N)
     and mean |f| over active contacts (N)."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             big = 0.0
             sq = 0.0
             fsum = 0.0
@@ -197,9 +200,11 @@ def cell_stress_fabric(
     |Y| = det((I + dE) H0) * 1 mm; fabric[c] = (1/M) sum n (x) n over active contacts;
     counts[c] = (active contacts, sliding contacts, broken bonds).
     """
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             F = ti.Matrix.identity(float, 2) + dE[c]
             area = (F @ H0[c]).determinant()
             S = ti.Matrix.zero(float, 2, 2)

@@ -9,6 +9,7 @@ independent of the other cells); updates are parallel over disks. Cells whose
 
 import taichi as ti
 
+from taichi_gem.backend import cell_spread
 from taichi_gem.launch import kernel
 
 
@@ -18,9 +19,11 @@ def cell_dot(
     a: ti.types.ndarray(), b: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template(),
 ):
     """out[c] = sum over disks of cell c of a_i . b_i."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             acc = 0.0
             for i in range(d0[c], d0[c] + nd[c]):
                 acc += a[i].dot(b[i])
@@ -70,9 +73,11 @@ def remove_mean_translation(
     v: ti.types.ndarray(), serial: ti.template(),
 ):
     """Subtract each cell's mean translation from v: the constraint <u1> = 0 (24)."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             subtract_mean_translation(c, d0, nd, v)
 
 
@@ -289,10 +294,13 @@ def bicg_kt_cells(
     """Per active cell: x = 0, then right-preconditioned BiCGSTAB on (K_T + (reg + shift)
     kn I) x = b until |r| <= rtol |b| (conv = 1), a breakdown (rhat . v, rho or omega
     zero) or ``maxit`` iterations; st[c] = (rho, rho_prev, alpha, omega, |b|, relres),
-    iters[c] the iterations; the cell's active flag is cleared."""
+    iters[c] the iterations; the cell's active flag is cleared. Cells spread over
+    CELL_SPREAD loop slots each when parallel (see there)."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             lo, hi = d0[c], d0[c] + nd[c]
             bb = _bicg_start(c, d0, nd, b, x, r, rhat, p, v)
             rho, rho_prev, alpha, omega, bn, relres = bb, 1.0, 1.0, 1.0, ti.sqrt(bb), 0.0

@@ -15,6 +15,7 @@ nb_a = floor(width_a / cutoff) (width_a the distance between the cell's faces), 
 
 import taichi as ti
 
+from taichi_gem.backend import cell_spread
 from taichi_gem.launch import kernel
 
 ERR_OVERFLOW = 1  # more than M neighbours for some disk
@@ -69,9 +70,11 @@ def bin_scan(
     bin_fill: ti.types.ndarray(), d0: ti.types.ndarray(), serial: ti.template(),
 ):
     """Exclusive prefix sum of bin counts within each cell (items start at the cell's d0)."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(b0.shape[0]):
-        if active[c] != 0:
+    for slot in range(b0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             run = d0[c]
             for b in range(b0[c], b0[c] + nbx[c] * nby[c]):
                 bin_start[b] = run
@@ -101,9 +104,11 @@ def bin_sort(
     items: ti.types.ndarray(), serial: ti.template(),
 ):
     """Insertion-sort each bin's items by disk index (determinism)."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(b0.shape[0]):
-        if active[c] != 0:
+    for slot in range(b0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             for b in range(b0[c], b0[c] + nbx[c] * nby[c]):
                 lo = bin_start[b]
                 for a in range(lo + 1, lo + bin_cnt[b]):
@@ -264,9 +269,11 @@ def drift_since_build(
     drift: ti.types.ndarray(), serial: ti.template(),
 ):
     """Per cell max |H' (s_eff - s_build)| (mm): non-affine motion since the list was built."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(drift.shape[0]):
-        if active[c] != 0:
+    for slot in range(drift.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             drift[c] = 0.0
     ti.loop_config(serialize=serial)
     for i in range(d_cell.shape[0]):

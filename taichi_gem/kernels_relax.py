@@ -12,6 +12,7 @@ r * rotation of each disk capped at frac * r_i (mm).
 
 import taichi as ti
 
+from taichi_gem.backend import cell_spread
 from taichi_gem.kernels_contact import contact_entry, disk_out_of_balance
 from taichi_gem.kernels_krylov import clamped, subtract_mean_translation
 from taichi_gem.launch import kernel
@@ -49,9 +50,11 @@ def fire_power(
     z: ti.types.ndarray(), out: ti.types.ndarray(), serial: ti.template(),
 ):
     """z = Minv res per disk; out[c] = (v . res, v . v, z . z) per cell."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             P, vv, zz = _power(c, d0, nd, Minv, res, v, z)
             out[c] = ti.Vector([P, vv, zz])
 
@@ -100,10 +103,13 @@ def fire_steps(
     ``n_steps`` FIRE steps with fire_f[c] = (dt, alpha, -): power P = v . r, mixing
     v <- (1 - alpha) v + alpha |v| z/|z| and dt growth after n_min positive steps, or
     v = 0, dt *= f_dec, alpha = alpha0 when P <= 0; then v += dt z, du += dt v (capped),
-    the mean translation removed, the cell's contacts and residual updated."""
+    the mean translation removed, the cell's contacts and residual updated. Cells spread
+    over CELL_SPREAD loop slots each when parallel (kernels_krylov.CELL_SPREAD)."""
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             k = fire_f[c]
             dt, alpha = k[0], k[1]
             cnt = fire_i[c]

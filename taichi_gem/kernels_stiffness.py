@@ -24,6 +24,7 @@ when it is the other disk.
 
 import taichi as ti
 
+from taichi_gem.backend import cell_spread
 from taichi_gem.contact_law import BONDED, OPEN, SLIP, STICK
 from taichi_gem.kernels_contact import contact_force
 from taichi_gem.launch import kernel
@@ -97,9 +98,11 @@ def cell_stress_linear(
 
     dSigma = -(1/|Y|) sum (df (x) l + f (x) dl) - Sigma tr((I + dE)^-1 dEdir).
     """
+    sp = ti.static(cell_spread(serial))
     ti.loop_config(serialize=serial)
-    for c in range(d0.shape[0]):
-        if active[c] != 0:
+    for slot in range(d0.shape[0] * sp):
+        c = slot // sp
+        if slot % sp == 0 and active[c] != 0:
             F = ti.Matrix.identity(float, 2) + dE[c]
             area = (F @ H0[c]).determinant()
             G = dEdir[c]

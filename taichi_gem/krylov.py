@@ -127,7 +127,7 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     return KrylovResult(iters, relres, conv)
 
 
-def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
+def bicgstab(batch, op, rhs, x, mask, rtol, maxit, parallel_cells=None) -> KrylovResult:
     """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero).
 
     ``op`` must be the exact Jacobian (kind 'KT', the only non-symmetric operator): its
@@ -136,6 +136,9 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     (:func:`kernels_krylov.bicg_kt_cells`); otherwise the per-cell scalars live on the
     device (``bicg_init``, ``bicg_kt_first``, ``bicg_kt_second``): two launches per
     iteration, the host polling only the cells' active flags. The same iterates either way.
+    ``parallel_cells`` (the per-cell form): the cells' solves shared out to the threads
+    (default: unless the batch is serial); a serial batch's long solves (the tangent's)
+    gain from it, its Newton directions (a few iterations a cell) do not.
     """
     if op.kind != "KT":
         raise ValueError(f"bicgstab takes the exact Jacobian (kind 'KT'), got {op.kind!r}")
@@ -147,9 +150,11 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
     st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
     b.set_active(mask)
     if cell_loops():  # each cell's whole solve in one thread (CPU)
+        if parallel_cells is None:
+            parallel_cells = not b.serial
         kk.bicg_kt_cells(b.d0, b.nd, b.active, rtol, int(maxit), st, b.Minv, b.kn, op.reg,
                          b.shift, b.e_cnt, b.e_j, b.kt_J, rhs, x, r, rhat, p, phat, v, s, z, t,
-                         conv, iters, b.serial)
+                         conv, iters, not parallel_cells)
         b.forget_active()
         return _bicg_result(b, mask)
     kk.bicg_init(b.d0, b.nd, b.active, rhs, x, r, rhat, p, v, st, conv, iters, b.serial)

@@ -746,7 +746,9 @@ def tangent(batch, mask=None) -> np.ndarray:
         # non-symmetric cells, and symmetric ones whose K_T is indefinite (PCG failed)
         rest = mask & ~ok
         if rest.any():
-            kr = bicgstab(b, op, rhs, x, rest, rtol, TANGENT_KRYLOV * st.max_krylov)
+            # long solves: shared out to the threads even in a serial batch
+            kr = bicgstab(b, op, rhs, x, rest, rtol, TANGENT_KRYLOV * st.max_krylov,
+                          parallel_cells=not b.serial or int(rest.sum()) >= 2)
             ok |= kr.converged
             relres = np.where(rest, kr.relres, relres)
         # both Krylov methods missed (a collapsing cell, K_T near-singular or indefinite):
