@@ -55,13 +55,14 @@ CELL_LOOPS: bool | None = None
 FAST_LAUNCH: bool | None = None
 
 
-# Taichi 1.7's CPU backend hands a parallel range loop to its thread pool in tasks of at
-# least 512 iterations, so a loop over the cells of a batch (512 or fewer) ran on one
-# thread whatever its work (measured: cpu time = wall time; 1024 iterations used both
-# cores). A per-cell loop therefore runs over CELL_SPREAD slots per cell on the CPU, the
-# first slot of each doing the cell: one cell per task (more in big batches), handed to
-# the threads as they free up. Same arithmetic per cell, so the same bits.
-CELL_SPREAD = 512
+# Taichi 1.7's CPU backend hands a parallel range loop to its thread pool in tasks of 512
+# to 1024 iterations, so a loop over the cells of a batch (512 or fewer) ran on one thread
+# whatever its work (measured: cpu time = wall time; 1024 iterations used both cores; the
+# packing generator had met it too, generate_kernels.CELL_STRIDE). A per-cell loop
+# therefore runs over CELL_SPREAD slots per cell on the CPU, the first slot of each doing
+# the cell: one cell per task (more in big batches), handed to the threads as they free
+# up. Same arithmetic per cell, so the same bits.
+CELL_SPREAD = 1024
 
 
 def cell_spread(serial) -> int:
