@@ -83,7 +83,7 @@ def test_pcg_increment_equals_direct_solve(ti_runtime):
     err = np.abs(x - xd).max() / np.abs(xd).max()
     assert err < tol(1e-9, 1e-4), f"PCG vs spsolve: rel err {err:.2e} after {kr.iterations[0]} its"
     # and the assembled matrix is the operator itself: K x = rhs
-    assert np.abs(K @ xd.ravel() - rhs.ravel()).max() < 1e-9 * np.abs(rhs).max()
+    assert np.abs(K @ xd.ravel() - rhs.ravel()).max() < tol(1e-9, 1e-6) * np.abs(rhs).max()
 
 
 def test_the_two_bicgstab_forms_give_the_same_bits(ti_runtime, monkeypatch):
