@@ -19,10 +19,13 @@ before its memory could be reused.
 
 Only on the CPU backend (and :data:`taichi_gem.backend.FAST_LAUNCH` switches it off);
 elsewhere, for keyword calls, and for arguments the plan does not know, the call goes to
-Taichi unchanged.
+Taichi unchanged. It uses Taichi 1.7's launch internals (``make_launch_context``,
+``Program.compile_kernel`` / ``launch_kernel``, ``get_ndarray_data_ptr_as_int``): should
+building an entry fail, that kernel goes back to Taichi's path for good, with a warning.
 """
 
 import functools
+import warnings
 import weakref
 
 import numpy as np
@@ -123,7 +126,12 @@ class FastKernel:
             return self.wrapped(*args)
         if e is None:
             self.wrapped(*args)  # compiles if needed, and runs
-            self._store(key, args, prog)
+            try:
+                self._store(key, args, prog)
+            except Exception as err:  # Taichi internals not as expected: its own path only
+                self.usable = False
+                warnings.warn(f"taichi_gem.launch: cached launches off for {self.__name__} "
+                              f"({type(err).__name__}: {err})", RuntimeWarning, stacklevel=2)
             return None
         ctx = e.ctx
         for ind, i in e.np_idx:

@@ -149,3 +149,23 @@ def test_a_sub_stepped_batch_gives_the_same_bits(ti_runtime, monkeypatch):
     assert out[True][3].max() > 1 and not out[True][2].all(), out[True][2:4]
     for x, y in zip(out[True], out[False]):
         assert np.array_equal(x, y), (x, y)
+
+
+def test_a_failing_entry_build_falls_back_to_taichis_path(ti_runtime, counted, monkeypatch):
+    """Should Taichi's internals not be what the cache expects, the kernel warns once and
+    goes through Taichi from then on, with the right results."""
+    def broken(*args, **kw):
+        raise AttributeError("no such internal")
+
+    monkeypatch.setattr(lk.axpy_k, "_store", broken)
+    monkeypatch.setattr(lk.axpy_k, "usable", True)
+    x = ti.ndarray(ti.f64, shape=4)
+    y = ti.ndarray(ti.f64, shape=4)
+    x.fill(1.0)
+    y.fill(0.0)
+    with pytest.warns(RuntimeWarning, match="cached launches off for axpy_k"):
+        lk.axpy_k(x, y, 1.0, 0, True)
+    for _ in range(2):
+        lk.axpy_k(x, y, 1.0, 0, True)
+    assert counted["axpy_k"] == 3 and not lk.axpy_k.cache and not lk.axpy_k.usable
+    assert np.array_equal(y.to_numpy(), np.full(4, 3.0))
