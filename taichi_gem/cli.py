@@ -36,12 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
         mod = importlib.import_module(modname)
         p = sub.add_parser(name, help=(mod.__doc__ or "").strip().splitlines()[0])
         p.add_argument(
-            "--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "gpu"],
-            help="Taichi backend (default cpu)",
+            "--arch", default=None, choices=["cpu", "cuda", "vulkan", "metal", "gpu"],
+            help="Taichi backend (default cpu, or the one this process already runs)",
         )
         p.add_argument(
-            "--precision", default="float64", choices=["float64", "float32"],
-            help="float precision of the cell kernels (default float64)",
+            "--precision", default=None, choices=["float64", "float32"],
+            help="float precision of the cell kernels (default float64, or the one this "
+                 "process already runs)",
         )
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
@@ -68,11 +69,24 @@ def _glue_negative_values(argv):
     return out
 
 
+def fill_backend_defaults(args) -> None:
+    """``--arch`` / ``--precision`` not given: the backend this process already runs (a
+    script or test that called ``taichi_gem.init`` and then ``main``), else cpu / float64."""
+    from taichi_gem import backend
+
+    rt = backend._runtime
+    if args.arch is None:
+        args.arch = rt.arch if rt is not None else "cpu"
+    if args.precision is None:
+        args.precision = rt.precision if rt is not None else "float64"
+
+
 def main(argv=None) -> int:
     """Entry point of the ``taichi-gem`` console script."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(_glue_negative_values(argv))
+    fill_backend_defaults(args)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

@@ -136,3 +136,24 @@ def test_isotropic_compression_keeps_the_assembly_and_reaches_the_pressure(ti_ru
     assert np.abs(np.diag(S) + 0.3).max() <= 2e-3 * 0.3, S
     with pytest.raises(ValueError, match="pressure must be > 0"):
         compress_isotropically(pk, 0.0, law)
+
+
+def test_backend_flags_default_to_the_process_runtime(monkeypatch):
+    """Without --arch / --precision a command runs on the backend the process already
+    has (so a script or a float32 test session can call main), else on cpu / float64."""
+    from types import SimpleNamespace
+
+    from taichi_gem import backend
+    from taichi_gem.cli import fill_backend_defaults
+
+    monkeypatch.setattr(backend, "_runtime", None)
+    a = SimpleNamespace(arch=None, precision=None)
+    fill_backend_defaults(a)
+    assert (a.arch, a.precision) == ("cpu", "float64")
+    monkeypatch.setattr(backend, "_runtime", backend.Runtime("cpu", "float32", "x64"))
+    a = SimpleNamespace(arch=None, precision=None)
+    fill_backend_defaults(a)
+    assert (a.arch, a.precision) == ("cpu", "float32")
+    a = SimpleNamespace(arch="cuda", precision="float64")  # given flags win
+    fill_backend_defaults(a)
+    assert (a.arch, a.precision) == ("cuda", "float64")
