@@ -220,7 +220,7 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
 
     def result(ok, st, r, ref, msg, its, mu):
         return StepResult(ok, st, r, f_ext, its, tuple(history), ref, msg,
-                          load_factor=loads.lam0 + mu)
+                          load_factor=loads.lam0 + mu, controlled=True)
 
     def bordered(K, R_f, g):
         """(du (n_dofs,), dlam) of the bordered system at constraint residual g, or None."""

@@ -111,6 +111,9 @@ class StepResult:
         The displacement of the last Newton iterate, also when the material failed there
         (then ``state`` is the trial before it): where Newton tried to go. Path following
         (:mod:`macro.control`) picks its controlled point from it.
+    controlled : bool
+        True for a step of indirect displacement control (:mod:`macro.control`: the load
+        factor came out of the step), False for one at a prescribed load factor.
     """
 
     converged: bool
@@ -123,6 +126,7 @@ class StepResult:
     message: str
     load_factor: float | None = None
     attempt: np.ndarray | None = None
+    controlled: bool = False
 
     @property
     def u(self) -> np.ndarray:
@@ -432,10 +436,13 @@ def solve_path(
         run resumed mid-step left off (``on_progress``).
     on_progress : callable, optional
         ``on_progress(factor, state, size, bisections)`` after every committed sub-step
-        under displacement control that does not end its load step, with the committed
-        ``state``, the length of the next sub-step and the bisections of the load step so
-        far: everything needed to resume there (``start=factor, state=state,
-        first_size=size``, the same ``min_step``), e.g. for a checkpoint.
+        under displacement control that does not end its load step, and after a run of
+        controlled sub-steps (``follow``) has brought the load factor back past the one
+        that failed, with the committed ``state``, the length of the next sub-step and the
+        bisections of the load step so far: everything needed to resume there
+        (``start=factor, state=state, first_size=size``, the same ``min_step``), e.g. for
+        a checkpoint. Not inside a run of controlled sub-steps (their control point and
+        step size are not part of it); a resumed load step gets a fresh ``follow`` budget.
     **newton
         Passed to :func:`solve_step` (``thickness``, ``rtol``, ``atol``, ``utol``, ``uatol``,
         ``max_iter``, ``backtracks``, ``max_strain_growth``).
@@ -501,6 +508,8 @@ def solve_path(
                 bisections += cuts
                 followed += len(subs)
                 size = max(floor, min(size, abs(target - lam)))
+                if on_progress is not None:  # back under displacement control: resumable
+                    on_progress(lam, state, size, bisections - cuts0)
                 continue
             if at_floor and on_floor is not None and on_floor():
                 continue  # the material tries harder: the same sub-step again

@@ -23,6 +23,9 @@ LOAD_COLUMNS = ("step", "load_factor")
 CONV_COLUMNS = ("step", "load_factor", "substeps", "bisections", "newton_iterations",
                 "residual_N", "reference_N", "cell_iterations", "wall_s", "cell_s", "rescues")
 REACTION_COLUMNS = ("step", "load_factor", "node", "x_mm", "y_mm", "Rx_N", "Ry_N")
+# substeps.csv, after the load step and the load factor: 1 for a sub-step under indirect
+# displacement control (path following: its load factor came out of it), 0 otherwise
+SUBSTEP_COLUMNS = ("controlled", "newton_iterations", "residual_N", "reference_N")
 
 
 def add_arguments(p):
@@ -218,6 +221,27 @@ def _trial_log(path: Path, append: bool):
     return write
 
 
+def _substep_log(path: Path, append: bool, problem):
+    """A writer of ``substeps.csv``: one row per committed sub-step, written as it commits
+    (``load_step, load_factor``, :data:`SUBSTEP_COLUMNS`, then the mean displacement and
+    summed reaction of every node set as in ``load_displacement.csv``): the path between
+    the load steps, e.g. where path following took the load factor back. Kept across
+    --resume, like ``trials.csv``."""
+    cols = ("load_step", "load_factor") + SUBSTEP_COLUMNS + load_columns(problem.sets)[2:]
+    if not (append and path.is_file()):
+        path.write_text(",".join(cols) + "\n")
+
+    def write(step: int, lam: float, res) -> None:
+        row = _load_row(problem, step, lam, res.state.u, res.reactions)
+        vals = row[:2] + [int(res.controlled), int(res.iterations),
+                          float(res.residual), float(res.reference)] + row[2:]
+        with open(path, "a") as fh:
+            fh.write(",".join(repr(v) if isinstance(v, float) else str(v)
+                              for v in vals) + "\n")
+
+    return write
+
+
 def _load_set(scene) -> str | None:
     """The node set whose reaction is the run's load parameter: ``[path] unload``, else the
     first set with a non-zero prescribed displacement (None: load control only)."""
@@ -348,6 +372,13 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     in_step = [ck.step + 1 if resume else 0]  # the load step the trials belong to
     trials = _trial_log(out / "trials.csv", append=resume)
     material.trial_log = lambda rec: trials(in_step[0], rec)
+    substep_log = _substep_log(out / "substeps.csv", resume, problem)
+
+    def on_substep(k, subs):
+        def record(f, res):
+            subs.append(res)
+            substep_log(k, f, res)
+        return record
 
     def checkpoint(k, lam, state, hist, partial=None):
         """The committed state after load step k, or (``partial``) inside load step k + 1."""
@@ -443,7 +474,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
             try:
                 pr = advance(mesh, material, loading, state, start, target, quad=quad,
                              max_bisections=sv.max_bisections, grow=sv.grow, step=k,
-                             follow=sv.path_following, on_substep=lambda f, r: subs.append(r),
+                             follow=sv.path_following, on_substep=on_substep(k, subs),
                              origin=lam, first_size=first,
                              on_progress=mid_step(k, lam, target, hist, t0, c0, r0, subs,
                                                   before), **newton)

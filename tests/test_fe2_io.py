@@ -248,6 +248,16 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
     _, trials_part = read_csv(part / "trials.csv")
     same = [i for i, c in enumerate(thead) if c not in ("trial", "wall_s")]
     assert np.array_equal(trials_part[:, same], trials[:, same]), (trials_part, trials)
+    # the sub-step log: one row per committed sub-step, the last of each load step that
+    # step's row of load_displacement.csv; none controlled (no path following here)
+    shead, subs = read_csv(full / "substeps.csv")
+    assert shead[:3] == ["load_step", "load_factor", "controlled"], shead
+    ends = np.array([np.flatnonzero(subs[:, 0] == k)[-1] for k in range(1, 5)])
+    cols = [shead.index(c) for c in head[1:]]
+    assert np.array_equal(subs[ends][:, cols], rows[1:, 1:]), (subs, rows)
+    assert np.all(subs[:, 2] == 0) and np.all(subs[:, 3] >= 1), subs
+    _, subs_part = read_csv(part / "substeps.csv")
+    assert np.array_equal(subs_part, subs), (subs_part, subs)
 
 
 class Killed(Exception):

@@ -209,7 +209,8 @@ def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
 
 def test_the_reduced_biaxial_example_drops_the_full_scenes_big_run_settings():
     """The full scene asks the settings its 512 Gauss points need (macro rtol 3e-4,
-    backtracks, the strain trust region, the LU tangents, the carried sub-step); the
+    backtracks, the strain trust region, the LU tangents, the carried sub-step, path
+    following); the
     reduced example (the README's) keeps the defaults its documented curves were run with."""
     from taichi_gem.cmd_example import biaxial_scene
     from taichi_gem.scene import parse_scene
@@ -218,8 +219,10 @@ def test_the_reduced_biaxial_example_drops_the_full_scenes_big_run_settings():
     small = parse_scene(biaxial_scene(0.2, "default", False), "reduced", ".")
     assert (full.mesh.nx, full.mesh.ny, full.path.steps) == (8, 16, (24,))
     assert (full.solver.rtol, full.solver.backtracks, full.solver.max_strain_growth,
-            full.cells.tangent_lu, full.solver.carry_substep) == (3e-4, 3, 2.0, True, True)
+            full.cells.tangent_lu, full.solver.carry_substep,
+            full.solver.path_following) == (3e-4, 3, 2.0, True, True, 40)
     assert (small.mesh.nx, small.mesh.ny, small.path.steps) == (1, 2, (12,))
     assert (small.solver.rtol, small.solver.backtracks, small.solver.max_strain_growth,
             small.cells.tangent_lu, small.solver.cell_substeps,
-            small.solver.carry_substep) == (1e-6, 0, 0.0, False, 1, False)
+            small.solver.carry_substep, small.solver.path_following) == (1e-6, 0, 0.0, False,
+                                                                         1, False, 0)

@@ -95,6 +95,11 @@ def test_path_follows_the_closed_form_snap_back():
     # it went back: the load factor fell below the plateau's return (h eps_f / U_MAX = 0.375
     # where the stress reaches zero) at least to within one controlled step, then came back
     assert lams.min() < 0.5 and np.any(np.diff(lams) < 0)
+    # the sub-steps say which were controlled: the load factor went back only in those,
+    # and displacement control took over again to end at the target
+    ctl = np.array([r.controlled for r in path.substeps])
+    assert ctl.any() and not ctl[-1], ctl
+    assert np.all(ctl[1:][np.diff(lams) < 0]), (lams, ctl)
     eps_p = SIG_P / E_MOD
     for r in path.substeps:
         s = r.stress.reshape(N_EL, 4, 3)
@@ -151,3 +156,30 @@ def test_a_follow_budget_too_small_fails_in_one_line():
     with pytest.raises(RuntimeError, match=r"not back past 0\.62\d+ after 5 controlled steps"):
         solve_path(mesh, mat, loads, [1.0], min_step=1e-3, follow=5, rtol=1e-10, atol=1e-5,
                    utol=1e-12)
+
+
+def test_a_run_resumed_where_path_following_handed_back_ends_the_same():
+    """``on_progress`` after the controlled sub-steps gives a resumable point: a run resumed
+    there (a copy of the material at that moment, ``start``/``state``/``first_size``) ends
+    in the same state, to the bit, as the run that went on."""
+    import copy
+
+    mesh, quad, mat, loads = bar()
+    kw = dict(min_step=1e-3, follow=200, rtol=1e-10, atol=1e-5, utol=1e-12)
+    points = []
+
+    def on_progress(lam, state, size, cuts):
+        points.append((lam, state, size, copy.deepcopy(mat)))
+
+    path = solve_path(mesh, mat, loads, [1.0], on_progress=on_progress, **kw)
+    subs = path.substeps
+    ctl = np.array([r.controlled for r in subs])
+    # where each run of controlled sub-steps handed back to displacement control
+    back = [subs[i].load_factor for i in range(len(subs) - 1) if ctl[i] and not ctl[i + 1]]
+    assert back, ctl
+    at = [p for p in points if p[0] == back[0]]
+    assert len(at) == 1, ([p[0] for p in points], back)
+    lam, state, size, mat2 = at[0]
+    again = solve_path(mesh, mat2, loads, [1.0], start=lam, state=state, first_size=size, **kw)
+    assert np.array_equal(again.state.u, path.state.u)
+    assert np.array_equal(again.state.stress, path.state.stress)
