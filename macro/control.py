@@ -39,7 +39,7 @@ from macro.assembly import assemble_internal_force, assemble_stiffness
 from macro.bc import constrained_dofs, external_force
 from macro.elements import Quadrature, gauss_strain
 from macro.material import MaterialFailure
-from macro.solver import State, StepResult, _factor
+from macro.solver import TRUST_GROWTH, TRUST_PINNED, State, StepResult, _factor, trust_scale_of
 
 __all__ = ["AffineLoads", "LocalControl", "follow", "local_control", "softest_point",
            "solve_step_controlled", "strain_norm", "tangent_rate"]
@@ -188,9 +188,18 @@ def tangent_rate(quad: Quadrature, K, loads: AffineLoads, free) -> np.ndarray | 
 def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: LocalControl,
                           dtau: float, *, quad: Quadrature, thickness: float = 1.0,
                           rtol: float = 1e-8, utol: float = 1e-8, atol: float = 1e-12,
-                          uatol: float | None = None, max_iter: int = 25, **_ignored):
+                          uatol: float | None = None, max_iter: int = 25, backtracks: int = 0,
+                          max_strain_growth: float = 0.0, **_ignored):
     """One step of indirect displacement control: ``tau`` grows by ``dtau`` from ``state``
     (the committed state at ``loads.lam0``), the load factor comes out.
+
+    The Newton corrections get the safeguards of :func:`macro.solver.solve_step`: a
+    material failure at a corrected iterate halves the correction (``backtracks`` times at
+    most), and with ``max_strain_growth = g > 0`` a correction is shortened before its trial
+    so that no Gauss point's step strain exceeds g times the predictor's largest (widening
+    while iterates on it have a state, fixed after a failed trial; an iterate on the fixed
+    radius whose correction points out ends the step). A correction ``(du, dlambda)`` of the bordered system keeps the linear
+    constraint (``v . du = 0`` once it holds), so a shortened one does too.
 
     Parameters
     ----------
@@ -201,7 +210,7 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
     control : LocalControl
     dtau : float
         Increment of the controlled strain (dimensionless).
-    rtol, utol, atol, uatol, max_iter, thickness
+    rtol, utol, atol, uatol, max_iter, thickness, backtracks, max_strain_growth
         As in :func:`macro.solver.solve_step` (other Newton keywords are ignored).
 
     Returns
@@ -252,7 +261,9 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
                       "not see the load", 0, 0.0)
     u += step[0]
     mu = step[1]
-    iterations, modified = 1, 0
+    iterations, modified, halved = 1, 0, 0
+    last = None  # the correction (du, dlambda) that led to u (None for the predictor)
+    cap, may_grow = np.inf, True  # the strain trust region (set at the predictor's trial)
     trial = state
     ref = atol
     while True:
@@ -260,8 +271,23 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
         try:
             stress, tangent = material.trial(E_step)
         except MaterialFailure as err:
-            return result(False, trial, np.zeros(mesh.n_dofs), ref,
-                          f"controlled step: material failure: {err}", iterations, mu)
+            if last is None or halved >= backtracks:
+                extra = f" ({halved} halvings of the correction)" if halved else ""
+                return result(False, trial, np.zeros(mesh.n_dofs), ref,
+                              f"controlled step: material failure{extra}: {err}",
+                              iterations, mu)
+            last = (0.5 * last[0], 0.5 * last[1])  # back along the correction
+            u -= last[0]
+            mu -= last[1]
+            halved += 1
+            continue
+        if max_strain_growth > 0:
+            if last is None:
+                peak = float(np.abs(E_step).max())
+                cap = max_strain_growth * peak if peak > 0 else np.inf
+            elif halved:  # a failed trial beyond: the radius stays here
+                cap, may_grow = min(cap, float(np.abs(E_step).max())), False
+        halved = 0
         trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
         _, f_ext = loads.at(mu)
         R = assemble_internal_force(quad, trial.stress, thickness) - f_ext
@@ -292,8 +318,20 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
             return result(False, trial, reactions, ref,
                           f"controlled step: no convergence in {max_iter} iterations "
                           f"(|R| = {res:.3e} N, ref {ref:.3e} N)", iterations, mu)
+        if max_strain_growth > 0:
+            scale = trust_scale_of(quad, E_step, du, cap)
+            if scale < 1 and may_grow and np.abs(E_step).max() >= (1 - 1e-9) * cap:
+                cap *= TRUST_GROWTH  # on the radius, the material fine there, pushing out
+                scale = trust_scale_of(quad, E_step, du, cap)
+            if scale < TRUST_PINNED:
+                return result(False, trial, reactions, ref,
+                              "controlled step: the Newton correction leaves the strain trust "
+                              f"region (max_strain_growth = {max_strain_growth:g}) at once",
+                              iterations, mu)
+            du, dl = du * scale, dl * scale
         u += du
         mu += dl
+        last = (du, dl)
         iterations += 1
 
 

@@ -371,7 +371,13 @@ def _trust_scale(quad, e, u, free, du_f, cap) -> float:
     within [-cap, cap]); ``u`` only gives the shape of a full displacement vector."""
     full = np.zeros_like(u)
     full[free] = du_f
-    d = gauss_strain(quad, full)
+    return trust_scale_of(quad, e, full, cap)
+
+
+def trust_scale_of(quad, e, du, cap) -> float:
+    """:func:`_trust_scale` of a full displacement correction ``du`` (free and prescribed
+    dofs: a controlled step moves both, :mod:`macro.control`)."""
+    d = gauss_strain(quad, du)
     with np.errstate(divide="ignore", invalid="ignore"):
         room = np.where(d > 0, (cap - e) / d, np.where(d < 0, (cap + e) / -d, np.inf))
     return float(np.clip(room.min(), 0.0, 1.0))

@@ -183,3 +183,88 @@ def test_a_run_resumed_where_path_following_handed_back_ends_the_same():
     again = solve_path(mesh, mat2, loads, [1.0], start=lam, state=state, first_size=size, **kw)
     assert np.array_equal(again.state.u, path.state.u)
     assert np.array_equal(again.state.stress, path.state.stress)
+
+
+class TwoModuliBar:
+    """Two elements in series, linear: eps11 modulus ``moduli[element]``, sigma22 = E eps22,
+    sigma12 = E/2 gamma12; records every trial's largest |E_step| and can fail on chosen
+    trials (``fail_on``: trial numbers, 1 = the predictor's)."""
+
+    def __init__(self, n_gp, moduli, fail_on=()):
+        self.n_gp, self.k = n_gp, np.repeat(np.asarray(moduli, float), 4)
+        self.E, self._trial, self.fail_on, self.seen = np.zeros((n_gp, 3)), None, set(fail_on), []
+
+    def trial(self, E_step):
+        self.seen.append(float(np.abs(E_step).max()))
+        if len(self.seen) in self.fail_on:
+            raise MaterialFailure(f"trial {len(self.seen)} fails on purpose")
+        E = self.E + E_step
+        self._trial = E
+        stress = np.column_stack([self.k * E[:, 0], E_MOD * E[:, 1], 0.5 * E_MOD * E[:, 2]])
+        tangent = np.zeros((self.n_gp, 3, 3))
+        tangent[:, 0, 0], tangent[:, 1, 1], tangent[:, 2, 2] = self.k, E_MOD, 0.5 * E_MOD
+        return stress, tangent
+
+    def commit(self):
+        self.E, self._trial = self._trial, None
+
+    def revert(self):
+        self._trial = None
+
+
+def two_moduli_step(**newton):
+    """A controlled step on the stiff element B (true moduli A 10, B 100 MPa) from a state
+    whose committed tangent says A is 100: the predictor strains A by dtau, the answer by
+    10 dtau (one stress in series)."""
+    from dataclasses import replace as dc_replace
+
+    from macro import initial_state
+
+    mesh = rectangle(2 * H_EL, 1.0, 2, 1)
+    quad = quadrature(mesh)
+    mat = TwoModuliBar(mesh.n_gp, [10.0, 100.0], newton.pop("fail_on", ()))
+    loads = Loads((Dirichlet("left", 0, 0.0), Dirichlet("bottom", 1, 0.0),
+                   Dirichlet("right", 0, 1.0)), ())
+    state = initial_state(mesh, mat, quad)
+    mat.seen.clear()
+    tangent = state.tangent.copy()
+    tangent[:4, 0, 0] = 100.0  # the committed tangent is wrong about A
+    state = dc_replace(state, tangent=tangent)
+    affine = AffineLoads(mesh, quad, loads.scaled, 0.0, 1.0)
+    u_rate = np.zeros(mesh.n_dofs)
+    u_rate[0::2] = mesh.nodes[:, 0]
+    control, _ = local_control(quad, u_rate, gp=4)  # a Gauss point of B, along x
+    dtau = 1e-3
+    res = solve_step_controlled(mesh, mat, state, affine, control, dtau, quad=quad,
+                                rtol=1e-12, utol=1e-12, **newton)
+    return res, mat.seen, dtau
+
+
+def test_controlled_corrections_keep_to_the_strain_trust_region():
+    """With max_strain_growth = 2 a controlled step's corrections stay within twice the
+    predictor's largest step strain, the radius doubling while the iterates are fine, and
+    the step ends at the same answer as without it (A strained 10 dtau, B dtau)."""
+    plain, seen_plain, dtau = two_moduli_step()
+    capped, seen, _ = two_moduli_step(max_strain_growth=2.0)
+    assert plain.converged and capped.converged, (plain.message, capped.message)
+    assert seen_plain[0] == pytest.approx(dtau) and seen_plain[1] == pytest.approx(10 * dtau)
+    assert seen[:4] == pytest.approx([dtau, 2 * dtau, 4 * dtau, 8 * dtau], rel=1e-9), seen
+    for r in (plain, capped):
+        np.testing.assert_allclose(r.strain[:4, 0], 10 * dtau, rtol=1e-9)
+        np.testing.assert_allclose(r.strain[4:, 0], dtau, rtol=1e-9)
+    assert capped.load_factor == pytest.approx(plain.load_factor, rel=1e-9)
+
+
+def test_a_controlled_correction_that_fails_is_halved_with_backtracks():
+    """The first corrected iterate's trial fails: without backtracks the step fails (one
+    line, the material's message); with one it halves that correction and goes on to the
+    same answer."""
+    failed, _, _ = two_moduli_step(fail_on={2})
+    assert not failed.converged and "fails on purpose" in failed.message
+    assert "halvings" not in failed.message
+    ok, seen, dtau = two_moduli_step(fail_on={2}, backtracks=1)
+    assert ok.converged, ok.message
+    assert seen[2] == pytest.approx(0.5 * (dtau + 10 * dtau), rel=1e-9), seen  # halfway
+    np.testing.assert_allclose(ok.strain[:4, 0], 10 * dtau, rtol=1e-9)
+    worse, _, _ = two_moduli_step(fail_on={2, 3}, backtracks=1)
+    assert not worse.converged and "(1 halvings of the correction)" in worse.message
