@@ -39,7 +39,8 @@ from macro.assembly import assemble_internal_force, assemble_stiffness
 from macro.bc import constrained_dofs, external_force
 from macro.elements import Quadrature, gauss_strain
 from macro.material import MaterialFailure
-from macro.solver import TRUST_GROWTH, TRUST_PINNED, State, StepResult, _factor, trust_scale_of
+from macro.solver import (TRUST_GROWTH, TRUST_PINNED, State, StepResult, _factor,
+                          strain_converged, trust_scale_of)
 
 __all__ = ["AffineLoads", "LocalControl", "follow", "local_control", "softest_point",
            "solve_step_controlled", "strain_norm", "tangent_rate"]
@@ -189,7 +190,8 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
                           dtau: float, *, quad: Quadrature, thickness: float = 1.0,
                           rtol: float = 1e-8, utol: float = 1e-8, atol: float = 1e-12,
                           uatol: float | None = None, max_iter: int = 25, backtracks: int = 0,
-                          max_strain_growth: float = 0.0, **_ignored):
+                          max_strain_growth: float = 0.0, strain_tol: float = 0.0,
+                          **_ignored):
     """One step of indirect displacement control: ``tau`` grows by ``dtau`` from ``state``
     (the committed state at ``loads.lam0``), the load factor comes out.
 
@@ -210,7 +212,7 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
     control : LocalControl
     dtau : float
         Increment of the controlled strain (dimensionless).
-    rtol, utol, atol, uatol, max_iter, thickness, backtracks, max_strain_growth
+    rtol, utol, atol, uatol, max_iter, thickness, backtracks, max_strain_growth, strain_tol
         As in :func:`macro.solver.solve_step` (other Newton keywords are ignored).
 
     Returns
@@ -309,7 +311,8 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
                           "controlled step: singular bordered system", iterations, mu)
         du, dl = step
         scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
-        if res <= rtol * ref and np.linalg.norm(du[free]) <= max(utol * scale, uatol):
+        if (res <= rtol * ref and np.linalg.norm(du[free]) <= max(utol * scale, uatol)
+                and strain_converged(quad, E_step, du, strain_tol, uatol)):
             msg = f"controlled step converged in {iterations} iterations"
             if modified:
                 msg += f" ({modified} with the committed tangent)"

@@ -8,8 +8,10 @@ Algorithm of one step (from the committed state ``u_n``, stress ``Sigma_n``, tan
 2. Iterate: ``E_step = B (u - u_n)`` (the TOTAL increment of the step, never an
    accumulation of trial increments); ``Sigma, C = material.trial(E_step)``;
    ``R = f_int(Sigma) - f_ext``; solve ``K_ff(C) du_f = -R_f``.
-   Converged when ``|R_f| <= rtol * max(|f_ext + r|, atol)`` (``r`` the reactions) and
-   ``|du_f| <= max(utol * max(|u|, |u - u_n|), uatol)``; the correction is then not applied, so the
+   Converged when ``|R_f| <= rtol * max(|f_ext + r|, atol)`` (``r`` the reactions),
+   ``|du_f| <= max(utol * max(|u|, |u - u_n|), uatol)`` and, with ``strain_tol > 0``, no
+   component of any Gauss point's strain of ``du_f`` exceeds ``strain_tol`` times the
+   largest component of the step strain ``E_step``; the correction is then not applied, so the
    material's last trial is exactly the returned state. Otherwise ``u_f += du_f``.
 
 ``iterations`` counts linear solves applied to ``u`` (the predictor is the first), so a
@@ -228,6 +230,7 @@ def solve_step(
     max_iter: int = 25,
     backtracks: int = 0,
     max_strain_growth: float = 0.0,
+    strain_tol: float = 0.0,
 ) -> StepResult:
     """Newton iterations for one quasi-static load step (see the module docstring).
 
@@ -270,6 +273,15 @@ def solve_step(
         on the radius stays at (at most) the halved iterate's largest step strain, and an
         iterate on it whose correction points out (a scale below ``TRUST_PINNED``) ends
         the step (``converged=False``).
+
+    strain_tol : float
+        When > 0, a local test joins the two global ones: the next correction's strain, at
+        every Gauss point and in every component, is at most this fraction of the largest
+        step strain. In a softening band the macro stiffness is nearly zero, so a residual
+        within ``rtol`` (and a displacement correction small in norm) can stand for band
+        strains far from equilibrium; a state committed there leaves the next step a
+        correction its cells cannot take (docs/examples.md, the full 0.2 MPa biaxial).
+        0 (default): off.
 
     Returns
     -------
@@ -342,7 +354,8 @@ def solve_step(
             return result(False, trial, reactions, ref,
                           "singular tangent (the committed one too)", iterations)
         scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
-        if res <= rtol * ref and np.linalg.norm(du_f) <= max(utol * scale, uatol):
+        if (res <= rtol * ref and np.linalg.norm(du_f) <= max(utol * scale, uatol)
+                and strain_converged(quad, E_step, _full(u, free, du_f), strain_tol, uatol)):
             msg = f"converged in {iterations} iterations"
             if modified:
                 msg += f" ({modified} with the committed tangent: the trial one was singular)"
@@ -365,13 +378,29 @@ def solve_step(
         iterations += 1
 
 
+def _full(u, free, du_f) -> np.ndarray:
+    """A full displacement vector shaped like ``u``: ``du_f`` on the free dofs, 0 elsewhere."""
+    full = np.zeros_like(u)
+    full[free] = du_f
+    return full
+
+
+def strain_converged(quad, e, du, strain_tol, uatol=0.0) -> bool:
+    """The local convergence test (``strain_tol`` of :func:`solve_step`): every component of
+    every Gauss point's strain of the correction ``du`` (full vector) is at most
+    ``strain_tol`` times the largest component of the step strain ``e``; True when off (0)
+    or when no dof of ``du`` exceeds ``uatol`` (mm: a correction at the rounding floor)."""
+    if strain_tol <= 0 or float(np.abs(du).max(initial=0.0)) <= uatol:
+        return True
+    peak = float(np.abs(e).max(initial=0.0))
+    return float(np.abs(gauss_strain(quad, du)).max(initial=0.0)) <= strain_tol * peak
+
+
 def _trust_scale(quad, e, u, free, du_f, cap) -> float:
     """The largest s in [0, 1] with |e + E(s du_f)| <= cap in every component of every
     Gauss point, ``e`` the iterate's step strain (E linear in u: componentwise e + s d
     within [-cap, cap]); ``u`` only gives the shape of a full displacement vector."""
-    full = np.zeros_like(u)
-    full[free] = du_f
-    return trust_scale_of(quad, e, full, cap)
+    return trust_scale_of(quad, e, _full(u, free, du_f), cap)
 
 
 def trust_scale_of(quad, e, du, cap) -> float:
@@ -451,7 +480,7 @@ def solve_path(
         step size are not part of it); a resumed load step gets a fresh ``follow`` budget.
     **newton
         Passed to :func:`solve_step` (``thickness``, ``rtol``, ``atol``, ``utol``, ``uatol``,
-        ``max_iter``, ``backtracks``, ``max_strain_growth``).
+        ``max_iter``, ``backtracks``, ``max_strain_growth``, ``strain_tol``).
 
     Returns
     -------

@@ -296,7 +296,7 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     out = Path(out)
     sv, rs = scene.solver, scene.run
     newton = dict(rtol=sv.rtol, utol=sv.utol, max_iter=sv.max_iter, backtracks=sv.backtracks,
-                  max_strain_growth=sv.max_strain_growth)
+                  max_strain_growth=sv.max_strain_growth, strain_tol=sv.strain_tol)
     ckpt_path = out / "checkpoint.npz"
     if resume:
         ck = load_checkpoint(ckpt_path)  # before the (slow) cell preparation

@@ -137,6 +137,7 @@ class SolverSpec:
     cell_restarts: int = 0
     backtracks: int = 0
     max_strain_growth: float = 0.0
+    strain_tol: float = 0.0
     path_following: int = 0
     carry_substep: bool = False
 
@@ -464,6 +465,8 @@ def _solver(source, data) -> SolverSpec:
         max_strain_growth=t.get("max_strain_growth", "float", 0.0, "(of the predictor's)",
                                 check=lambda v: v == 0 or v >= 1,
                                 problem="must be 0 (off) or >= 1"),
+        strain_tol=t.get("strain_tol", "float", 0.0, "(of the largest step strain)",
+                         check=lambda v: 0 <= v < 1, problem="must lie in [0, 1) (0: off)"),
         path_following=t.get("path_following", "int", 0, "controlled sub-steps",
                              *_within(0, 10000)),
         carry_substep=t.get("carry_substep", "bool", False),

@@ -110,6 +110,8 @@ BAD = [
     ("[solver]", "[solver]\nrescue_substeps = 65", r"rescue_substeps = 65 sub-steps: must lie"),
     ("[solver]", "[solver]\nbacktracks = 11", r"backtracks = 11 halvings: must lie in \[0, 10\]"),
     ("[solver]", "[solver]\ncarry_substep = 2", r"\[solver\] carry_substep = 2.*true or false"),
+    ("[solver]", "[solver]\nstrain_tol = 1.5",
+     r"strain_tol = 1.5 \(of the largest step strain\): must lie in \[0, 1\)"),
     ("[solver]", "[solver]\npath_following = -1",
      r"path_following = -1 controlled sub-steps: must lie in"),
     ("[cells]", "[cells]\npcg_rtol = 1.5", r"pcg_rtol = 1.5 .*must lie in \(0, 1\)"),
@@ -387,6 +389,7 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
 @pytest.mark.parametrize("module, func, kw, line, value", [
     ("macro.solver", "solve_step", "backtracks", "backtracks = 2", 2),
     ("taichi_gem.fe2", "solve_path", "follow", "path_following = 7", 7),
+    ("macro.solver", "solve_step", "strain_tol", "strain_tol = 0.05", 0.05),
 ])
 def test_solver_keys_reach_the_newton_and_the_path(ti_runtime, tmp_path, monkeypatch, module,
                                                    func, kw, line, value):

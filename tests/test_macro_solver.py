@@ -416,3 +416,57 @@ def test_bisection_floor_gives_one_line_error():
     except RuntimeError as err:
         assert "\n" not in str(err), str(err)
     assert material.commits == 0, f"a failed path committed {material.commits} times"
+
+
+class SoftSeries:
+    """Two elements in series along x, linear: eps11 moduli ``k`` per element, sigma22 =
+    1e5 eps22 (stiff across, so the axial strain is the step's largest), sigma12 = 50
+    gamma12; the tangent it returns for the first (soft) element's eps11 is 5x the true
+    one (a wrong linearisation, as of a cell whose contacts change status)."""
+
+    def __init__(self, n_gp, k=(1.0, 100.0)):
+        self.n_gp, self.k = n_gp, np.repeat(np.asarray(k, float), n_gp // 2)
+        self.E, self._trial = np.zeros((n_gp, 3)), None
+
+    def trial(self, E_step):
+        E = self.E + E_step
+        self._trial = E
+        stress = np.column_stack([self.k * E[:, 0], 1e5 * E[:, 1], 50.0 * E[:, 2]])
+        tangent = np.zeros((self.n_gp, 3, 3))
+        tangent[:, 0, 0] = np.where(np.arange(self.n_gp) < self.n_gp // 2, 5.0, 1.0) * self.k
+        tangent[:, 1, 1], tangent[:, 2, 2] = 1e5, 50.0
+        return stress, tangent
+
+    def commit(self):
+        self.E, self._trial = self._trial, None
+
+    def revert(self):
+        self._trial = None
+
+
+def test_strain_tol_catches_a_soft_point_that_the_residual_test_misses():
+    """A soft element in series, its tangent wrong by 5x, beside a large lateral traction
+    that sets the reference force: rtol 1e-3 accepts the predictor, its strain 3.8 % off
+    the exact answer (its residual is a soft element's force, 1e-6 of the reference);
+    ``strain_tol = 1e-4`` goes on until the strain error is ~1e-4 of the step's largest
+    strain (exact: eps_A = U k_B / (k_A + k_B), k_A = 1, k_B = 100, h = 1: one stress in
+    series)."""
+    from macro import Traction
+
+    mesh = rectangle(2.0, 1.0, 2, 1)
+    quad = quadrature(mesh)
+    U = 1e-3
+    loads = Loads([Dirichlet("left", 0, 0.0), Dirichlet("bottom", 1, 0.0),
+                   Dirichlet("right", 0, U)], [Traction("top", np.array([0.0, -10.0]))])
+    eps_a = U * 100.0 / 101.0
+    errs, its = {}, {}
+    for tol in (0.0, 1e-4):
+        mat = SoftSeries(mesh.n_gp)
+        state = initial_state(mesh, mat, quad)
+        res = solve_step(mesh, mat, state, loads, quad=quad, rtol=1e-3, utol=1.0,
+                         max_iter=80, strain_tol=tol)
+        assert res.converged, res.message
+        errs[tol] = abs(res.strain[:4, 0].mean() - eps_a) / eps_a
+        its[tol] = res.iterations
+    assert errs[0.0] > 0.03 and its[0.0] == 1, (errs, its)  # the predictor, far off
+    assert errs[1e-4] < 1e-3 and its[1e-4] > 1, (errs, its)
