@@ -66,8 +66,16 @@ def force_network(x, ci, l, N, width_max, z=0.01):
 
 
 def _plotter(size):
+    """An offscreen plotter. Without an X display (``DISPLAY`` unset or empty) VTK >= 9.4
+    is asked for its EGL window first (``VTK_DEFAULT_OPENGL_WINDOW``, unless the user set
+    it): it would try X first, print "bad X server connection" and then fall back to EGL
+    anyway; an unavailable EGL still falls back (to OSMesa, then X)."""
+    import os
+
     import pyvista as pv
 
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     return pv.Plotter(off_screen=True, window_size=size)
 
 
