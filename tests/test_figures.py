@@ -3,6 +3,7 @@ the geometry drawn is checked in numpy, the PNGs for content, the specimen curve
 elasticity."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -205,6 +206,24 @@ def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
             assert (f / "figures" / name).is_file(), f"{f.name}: missing {name}"
     assert peaks[1] > 1.05 * peaks[0], f"peak deviator does not rise with pressure: {peaks}"
     assert _ink(out / "figures" / "fig10_specimen_curves.png")[1] > 0.05
+    # examples/plot_substeps.py draws a load step's sub-steps from the run's substeps.csv,
+    # and its q is the one of the specimen curves at the step's end
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "plot_substeps.py"
+    spec = importlib.util.spec_from_file_location("plot_substeps", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    png = tmp_path / "subs.png"
+    assert mod.main([str(folders[0]), "--step", "6", "--out", str(png)]) == 0
+    assert _ink(png)[1] > 0.02
+    assert mod.main([str(folders[0]), "--step", "99", "--out", str(png)]) == 2
+    import csv
+
+    last = [r for r in csv.DictReader(open(folders[0] / "substeps.csv"))
+            if r["load_step"] == "6"][-1]
+    q6 = -float(last["top_Ry_N"]) / 50.0 - 0.3  # the reduced specimen is 50 mm wide
+    assert q6 == pytest.approx(specimen_curves(folders[0])["q"][6], rel=1e-9, abs=1e-12)
 
 
 def test_the_reduced_biaxial_example_drops_the_full_scenes_big_run_settings():
