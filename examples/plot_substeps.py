@@ -28,7 +28,8 @@ def main(argv=None) -> int:
     try:
         rows = [r for r in csv.DictReader(open(a.run / "substeps.csv"))
                 if int(r["load_step"]) == a.step]
-        spec = json.loads((a.run / "run.json").read_text())["specimen"]
+        info = json.loads((a.run / "run.json").read_text())
+        spec = info["specimen"]
     except (OSError, KeyError, ValueError) as exc:
         print(f"plot_substeps: {a.run}: {type(exc).__name__}: {exc} (needs substeps.csv and "
               "a run.json with a specimen)", file=sys.stderr)
@@ -60,7 +61,8 @@ def main(argv=None) -> int:
     ax[0].legend(fontsize=8)
     ax[1].set_xlabel("axial strain (%)")
     ax[1].set_ylabel("q (MPa)")
-    fig.suptitle(f"{a.run.name}: the sub-steps of load step {a.step}", fontsize=10)
+    title = info.get("title") or a.run.name
+    fig.suptitle(f"{title}: the sub-steps of load step {a.step}", fontsize=10)
     fig.tight_layout()
     out = a.out or a.run / "figures" / f"substeps_step{a.step}.png"
     out.parent.mkdir(parents=True, exist_ok=True)
