@@ -39,8 +39,8 @@ from macro.assembly import assemble_internal_force, assemble_stiffness
 from macro.bc import constrained_dofs, external_force
 from macro.elements import Quadrature, gauss_strain
 from macro.material import MaterialFailure
-from macro.solver import (TRUST_GROWTH, TRUST_PINNED, State, StepResult, _factor,
-                          strain_converged, trust_scale_of)
+from macro.solver import (TRUST_PINNED, State, StepResult, _factor, strain_converged,
+                          trust_region)
 
 __all__ = ["AffineLoads", "LocalControl", "follow", "local_control", "softest_point",
            "solve_step_controlled", "strain_norm", "tangent_rate"]
@@ -200,8 +200,9 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
     most), and with ``max_strain_growth = g > 0`` a correction is shortened before its trial
     so that no Gauss point's step strain exceeds g times the predictor's largest (widening
     while iterates on it have a state, fixed after a failed trial; an iterate on the fixed
-    radius whose correction points out ends the step). A correction ``(du, dlambda)`` of the bordered system keeps the linear
-    constraint (``v . du = 0`` once it holds), so a shortened one does too.
+    radius whose correction points out ends the step; :func:`macro.solver.trust_region`).
+    A correction ``(du, dlambda)`` of the bordered system keeps the linear constraint
+    (``v . du = 0`` once it holds), so a shortened one does too.
 
     Parameters
     ----------
@@ -322,10 +323,7 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
                           f"controlled step: no convergence in {max_iter} iterations "
                           f"(|R| = {res:.3e} N, ref {ref:.3e} N)", iterations, mu)
         if max_strain_growth > 0:
-            scale = trust_scale_of(quad, E_step, du, cap)
-            if scale < 1 and may_grow and np.abs(E_step).max() >= (1 - 1e-9) * cap:
-                cap *= TRUST_GROWTH  # on the radius, the material fine there, pushing out
-                scale = trust_scale_of(quad, E_step, du, cap)
+            scale, cap = trust_region(quad, E_step, du, cap, may_grow)
             if scale < TRUST_PINNED:
                 return result(False, trial, reactions, ref,
                               "controlled step: the Newton correction leaves the strain trust "

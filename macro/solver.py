@@ -364,10 +364,7 @@ def solve_step(
             msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
             return result(False, trial, reactions, ref, msg, iterations)
         if max_strain_growth > 0:
-            scale = _trust_scale(quad, E_step, u, free, du_f, cap)
-            if scale < 1 and may_grow and np.abs(E_step).max() >= (1 - 1e-9) * cap:
-                cap *= TRUST_GROWTH  # on the radius, the material fine there, pushing out
-                scale = _trust_scale(quad, E_step, u, free, du_f, cap)
+            scale, cap = trust_region(quad, E_step, _full(u, free, du_f), cap, may_grow)
             if scale < TRUST_PINNED:  # on the radius and pushing out: the same trial again
                 return result(False, trial, reactions, ref,
                               "the Newton correction leaves the strain trust region "
@@ -396,16 +393,23 @@ def strain_converged(quad, e, du, strain_tol, uatol=0.0) -> bool:
     return float(np.abs(gauss_strain(quad, du)).max(initial=0.0)) <= strain_tol * peak
 
 
-def _trust_scale(quad, e, u, free, du_f, cap) -> float:
-    """The largest s in [0, 1] with |e + E(s du_f)| <= cap in every component of every
-    Gauss point, ``e`` the iterate's step strain (E linear in u: componentwise e + s d
-    within [-cap, cap]); ``u`` only gives the shape of a full displacement vector."""
-    return trust_scale_of(quad, e, _full(u, free, du_f), cap)
+def trust_region(quad, e, du, cap, may_grow) -> tuple[float, float]:
+    """The strain trust region's ``(scale, cap)`` for a correction ``du`` (full vector: a
+    controlled step, :mod:`macro.control`, moves the prescribed dofs too) from an iterate of
+    step strain ``e``: the scale of :func:`_trust_scale`, after widening the radius by
+    ``TRUST_GROWTH`` when the iterate sits on it, the correction points out and the radius
+    ``may_grow`` (no failed trial yet)."""
+    scale = _trust_scale(quad, e, du, cap)
+    if scale < 1 and may_grow and np.abs(e).max() >= (1 - 1e-9) * cap:
+        cap *= TRUST_GROWTH  # on the radius, the material fine there, pushing out
+        scale = _trust_scale(quad, e, du, cap)
+    return scale, cap
 
 
-def trust_scale_of(quad, e, du, cap) -> float:
-    """:func:`_trust_scale` of a full displacement correction ``du`` (free and prescribed
-    dofs: a controlled step moves both, :mod:`macro.control`)."""
+def _trust_scale(quad, e, du, cap) -> float:
+    """The largest s in [0, 1] with |e + E(s du)| <= cap in every component of every
+    Gauss point, ``e`` the iterate's step strain, ``du`` a full displacement correction
+    (E linear in u: componentwise e + s d within [-cap, cap])."""
     d = gauss_strain(quad, du)
     with np.errstate(divide="ignore", invalid="ignore"):
         room = np.where(d > 0, (cap - e) / d, np.where(d < 0, (cap + e) / -d, np.inf))
