@@ -151,6 +151,12 @@ class CellBatch:
         # cell -> the breakpoints (fractions of the step) of the sub-steps it took in this
         # step (solver.solve_step), until commit / revert
         self.cell_path: dict[int, list[float]] = {}
+        # du/dE per disk from the last tangent's condensation solves ((n, 3, 3): disk,
+        # fluctuation component, Voigt strain component), valid for the cells in sens_ok:
+        # the predictor of the next solve (solver.predictor_of)
+        self.sens_np: np.ndarray | None = None
+        self.sens_ok = np.zeros(self.C, dtype=bool)
+        self.predicted_np = np.zeros(self.C, dtype=bool)  # last solve started predicted
         from taichi_gem import solver
 
         all_cells = np.ones(self.C, dtype=bool)
@@ -201,6 +207,7 @@ class CellBatch:
         self.fire_sums = _vec(C, 3, f)  # FIRE per-cell (v.r, v.v, z.z)
         self.bicg_state = _vec(C, 6, f)  # BiCGSTAB (rho, rho_prev, alpha, omega, |b|, relres)
         self.bicg_conv = _sca(C, ti.i32)
+        self.bicg_rtol = _sca(C, f)  # BiCGSTAB relative tolerance per cell (forcing term)
         self.bicg_iters = _sca(C, ti.i32)
         self.fire_coef = _vec(C, 3, f)  # FIRE per-cell (a, b, dt); fire_steps: (dt, alpha, -)
         self._fire_count = None  # fire_steps: (n_pos, steps, cap), see fire_counters
@@ -379,6 +386,7 @@ class CellBatch:
         The state committed before is kept per cell, so :meth:`revert` still goes back to it
         and :meth:`commit` records the cracks of the whole step."""
         mask = np.asarray(mask, dtype=bool)
+        self.sens_ok &= ~mask  # a new reference: the sensitivity is not its own
         for c in np.flatnonzero(mask):
             c = int(c)
             if c not in self._pre_restart:
@@ -477,6 +485,8 @@ class CellBatch:
                    step_index=np.array(self.step_index), rebuilds=np.array(self.rebuilds),
                    n=np.array(self.n), C=np.array(self.C),
                    cracks=(np.concatenate(self.cracks) if self.cracks else np.zeros((0, 7))))
+        if self.sens_np is not None and self.sens_ok.any():  # the next solve's predictor
+            out.update(sens=self.sens_np.copy(), sens_ok=self.sens_ok.copy())
         return out
 
     def load_state(self, state: dict) -> None:
@@ -504,6 +514,11 @@ class CellBatch:
         cr = np.asarray(state["cracks"])
         self.cracks = [cr] if len(cr) else []
         self.err_np[:] = 0
+        if "sens" in state:
+            self.sens_np = np.asarray(state["sens"], dtype=np.float64).copy()
+            self.sens_ok = np.asarray(state["sens_ok"], dtype=bool).copy()
+        else:
+            self.sens_np, self.sens_ok = None, np.zeros(self.C, dtype=bool)
         all_cells = np.ones(self.C, dtype=bool)
         solver.update_contacts(self, all_cells)
         solver.compute_stress(self, all_cells)

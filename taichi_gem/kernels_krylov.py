@@ -174,7 +174,7 @@ def _kt_row(i, c, kn: ti.template(), reg, shift: ti.template(), e_cnt: ti.templa
 @kernel
 def bicg_kt_first(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
-    active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
+    active: ti.types.ndarray(), rtol: ti.types.ndarray(), st: ti.types.ndarray(),
     Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
     r: ti.types.ndarray(), rhat: ti.types.ndarray(), p: ti.types.ndarray(),
@@ -216,7 +216,7 @@ def bicg_kt_first(
             relres = ti.sqrt(ss) / k[4]
             st[c] = ti.Vector([k[0], k[1], alpha, k[3], k[4], relres])
             iters[c] += 1
-            if relres <= rtol:
+            if relres <= rtol[c]:
                 conv[c] = 1
                 active[c] = 0
             elif rv == 0.0:
@@ -226,7 +226,7 @@ def bicg_kt_first(
 @kernel
 def bicg_kt_second(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), d_cell: ti.types.ndarray(),
-    active: ti.types.ndarray(), rtol: float, st: ti.types.ndarray(),
+    active: ti.types.ndarray(), rtol: ti.types.ndarray(), st: ti.types.ndarray(),
     Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
     s: ti.types.ndarray(), z: ti.types.ndarray(), t: ti.types.ndarray(),
@@ -264,7 +264,7 @@ def bicg_kt_second(
                 rho += rhat[i].dot(ri)
             relres = ti.sqrt(rr) / k[4]
             st[c] = ti.Vector([rho, k[0], k[2], omega, k[4], relres])
-            if relres <= rtol:
+            if relres <= rtol[c]:
                 conv[c] = 1
                 active[c] = 0
             elif rho == 0.0 or omega == 0.0:
@@ -283,7 +283,7 @@ def bicg_kt_second(
 @kernel
 def bicg_kt_cells(
     d0: ti.types.ndarray(), nd: ti.types.ndarray(), active: ti.types.ndarray(),
-    rtol: float, maxit: int, st: ti.types.ndarray(),
+    rtol: ti.types.ndarray(), maxit: int, st: ti.types.ndarray(),
     Minv: ti.types.ndarray(), kn: ti.types.ndarray(), reg: float, shift: ti.types.ndarray(),
     e_cnt: ti.types.ndarray(), e_j: ti.types.ndarray(), kt_J: ti.types.ndarray(),
     b: ti.types.ndarray(), x: ti.types.ndarray(), r: ti.types.ndarray(),
@@ -327,7 +327,7 @@ def bicg_kt_cells(
                     ss += si.dot(si)
                 relres = ti.sqrt(ss) / bn
                 its += 1
-                if relres <= rtol:
+                if relres <= rtol[c]:
                     ok, go = 1, 0
                 elif rv == 0.0:
                     go = 0  # breakdown
@@ -352,7 +352,7 @@ def bicg_kt_cells(
                         rho_new += rhat[i].dot(ri)
                     relres = ti.sqrt(rr) / bn
                     rho_prev, rho = rho, rho_new
-                    if relres <= rtol:
+                    if relres <= rtol[c]:
                         ok, go = 1, 0
                     elif rho == 0.0 or omega == 0.0:
                         go = 0  # breakdown

@@ -128,7 +128,8 @@ def pcg(batch, op, rhs, x, mask, rtol, maxit) -> KrylovResult:
 
 
 def bicgstab(batch, op, rhs, x, mask, rtol, maxit, parallel_cells=None) -> KrylovResult:
-    """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero).
+    """Solve K x = rhs per cell with right-preconditioned BiCGSTAB (x starts at zero)
+    to the relative residual ``rtol`` (scalar, or (C,): each cell its own).
 
     ``op`` must be the exact Jacobian (kind 'KT', the only non-symmetric operator): its
     matvec is fused into the iteration. With ``backend.cell_loops()`` (the CPU) each
@@ -148,6 +149,8 @@ def bicgstab(batch, op, rhs, x, mask, rtol, maxit, parallel_cells=None) -> Krylo
     phat = w["q"]
     mask = np.asarray(mask, dtype=bool)
     st, conv, iters = b.bicg_state, b.bicg_conv, b.bicg_iters
+    b.upload(b.bicg_rtol, np.broadcast_to(np.asarray(rtol, dtype=b.npf), (b.C,)))
+    rtol = b.bicg_rtol
     b.set_active(mask)
     if cell_loops():  # each cell's whole solve in one thread (CPU)
         if parallel_cells is None:

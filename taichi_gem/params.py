@@ -175,7 +175,7 @@ class SolverSettings:
     tol_eq: float = 1e-8
     tol_stall: float = 1e-3
     pcg_rtol: float = 0.3
-    tangent_rtol: float = 1e-8
+    tangent_rtol: float = 1e-6
     tangent_lu: bool = False
     max_newton: int = 200
     max_krylov: int = 100

@@ -117,7 +117,7 @@ class CellSpec:
     tol_stall: float = 1e-3
     max_newton: int = 200
     pcg_rtol: float = 0.3
-    tangent_rtol: float = 1e-8
+    tangent_rtol: float = 1e-6
     tangent_lu: bool = False
 
 
@@ -432,7 +432,7 @@ def _cells(source, data, base: Path) -> CellSpec:
         max_newton=t.get("max_newton", "int", 200, "iterations", *_pos),
         pcg_rtol=t.get("pcg_rtol", "float", 0.3, "(of the Newton residual)",
                        check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
-        tangent_rtol=t.get("tangent_rtol", "float", 1e-8, "(of the condensation residual)",
+        tangent_rtol=t.get("tangent_rtol", "float", 1e-6, "(of the condensation residual)",
                            check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
         tangent_lu=t.get("tangent_lu", "bool", False),
     )

@@ -38,7 +38,12 @@ VOIGT_UNITS = np.array(
 )
 
 
-STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell gives up
+STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell relaxes or gives up
+# ... or this many, for a cell that has escaped (ESCAPE_AFTER rejected steps in a row) at
+# least CYCLE_ESCAPES times since its last relaxation: cycling between contact states,
+# which the relaxation ends at once (docs/decisions/cell-newton-stragglers.md)
+CYCLE_WINDOW = 6
+CYCLE_ESCAPES = 2
 PTC_GROW = 10.0  # shift growth after a step that did not lower the residual
 TANGENT_KRYLOV = 20  # the condensation solves (tight tolerance) get this many times max_krylov
 # the condensation solves stop at no less than this many units of roundoff: in float32 a
@@ -318,7 +323,8 @@ def _damp(cells, sigma) -> None:
     sigma[cells] = np.minimum(sigma[cells] * PTC_GROW, PTC_MAX)
 
 
-def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepReport:
+def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
+                predictor=None) -> StepReport:
     """Iterate the masked cells to equilibrium (40) at their current trial step strain.
 
     Starts from the current trial fluctuations du (zero after commit/revert; the last
@@ -343,6 +349,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
     op_t = StiffnessOperator(b, "KT", st.reg)
     sigma = np.full(C, st.ptc_min)  # pseudo-time shift per cell (x kn)
     escape = np.zeros(C, dtype=bool)  # accept the next step even if the merit rises
+    escapes = np.zeros(C, dtype=np.int64)  # escapes since the last relaxation
     rejected = np.zeros(C, dtype=np.int64)  # consecutive rejected steps
     relaxed = np.zeros(C, dtype=np.int64)  # pseudo-dynamic relaxations so far
     budget = np.broadcast_to(np.asarray(st.max_relax if max_relax is None else max_relax), (C,))
@@ -353,6 +360,8 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
     x = b.work["x"]
     update_contacts(b, act)
     ratio, bad = _ratios(b, act)
+    if predictor is not None:
+        _apply_predictor(b, act, predictor, ratio, bad)
     for it in range(st.max_newton + 1):
         done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + b.force_noise)
         resid[act] = ratio[act]
@@ -362,10 +371,14 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
         if np.any(act & bad):
             b.err_np[act & bad] |= kn_.ERR_NONFINITE
         act = act & ~done & ~bad
-        if it >= 2 * STALL_WINDOW:
-            # no tenfold progress over the last window: no equilibrium nearby
+        if it >= 2 * CYCLE_WINDOW:
+            # no tenfold progress over the last window: no equilibrium nearby (or a cycle)
             h = np.where(np.isnan(np.array(history)), np.inf, np.array(history))
-            stalled = act & (h[-STALL_WINDOW:].min(axis=0) > 0.1 * h[:-STALL_WINDOW].min(axis=0))
+            cyc = h[-CYCLE_WINDOW:].min(axis=0) > 0.1 * h[:-CYCLE_WINDOW].min(axis=0)
+            stalled = act & cyc & (escapes >= CYCLE_ESCAPES)
+            if it >= 2 * STALL_WINDOW:
+                stalled |= act & (h[-STALL_WINDOW:].min(axis=0)
+                                  > 0.1 * h[:-STALL_WINDOW].min(axis=0))
             # first fallback: relax the cell by pseudo-dynamics, then Newton again
             again = stalled & (relaxed < budget)
             if again.any():
@@ -376,6 +389,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
                 ratio[again], bad[again] = r5[again], b5[again]
                 sigma[again] = st.ptc_min
                 rejected[again] = 0
+                escapes[again] = 0
                 for h in history:
                     h[again] = np.nan
                 stalled &= ~again
@@ -434,6 +448,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
         rejected[worse] += 1
         rejected[go & ~worse] = 0
         escape = worse & (rejected >= ESCAPE_AFTER)
+        escapes[escape] += 1
         sigma[escape] = st.ptc_min
         rejected[escape] = 0
         better = go & ~worse
@@ -456,6 +471,54 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None) -> StepRepor
     compute_stress(b, mask)
     return StepReport(conv, iters, kry, resid, b.err_np.copy(),
                       b.rebuilds - rebuilds0, fire)
+
+
+def _apply_predictor(b, act, predictor, ratio, bad) -> None:
+    """Start the cells of ``predictor`` = (cells (C,) bool, (n, 3) increments) at du +
+    increment, where that lowers their residual 2-norm (else they keep du); ``ratio``
+    and ``bad`` ((C,), of the plain start) are updated in place."""
+    cells, inc = predictor
+    use = act & cells & ~bad
+    if not use.any():
+        return
+    merit = b.merit_np.copy()
+    b.copy(b.du, b.du_prev)
+    du = b.host(b.du)
+    rows = np.repeat(use, b.nd_np)
+    du[rows] += inc[rows].astype(du.dtype)
+    b.upload(b.du, du)
+    b.set_active(use)
+    kk.remove_mean_translation(b.d0, b.nd, b.active, b.du, b.serial)
+    stale = lists_stale(b, use)
+    if stale.any():
+        rebuild_neighbours(b, stale)
+    update_contacts(b, use)
+    r1, b1 = _ratios(b, use)
+    worse = use & (b1 | (b.merit_np > merit))
+    if worse.any():
+        b.set_active(worse)
+        kk.lincomb(b.d_cell, b.active, _scal(b, 0.0), b.du, _scal(b, 1.0, "b"),
+                   b.du_prev, b.du, b.serial)
+        update_contacts(b, worse)
+        r2, b2 = _ratios(b, worse)
+        r1[worse], b1[worse] = r2[worse], b2[worse]
+    ratio[use], bad[use] = r1[use], b1[use]
+    b.predicted_np = use & ~worse
+
+
+def predictor_of(b, dE, m):
+    """The linearised fluctuation step du += X (dE - dE_trial) of the masked cells that
+    have a sensitivity X (the tangent's condensation solves), as (cells, (n, 3)) or None."""
+    if b.sens_np is None:
+        return None
+    cells = m & b.sens_ok
+    if not cells.any():
+        return None
+    d = np.asarray(dE, dtype=np.float64) - b.dE_np
+    dv = np.stack([d[:, 0, 0], d[:, 1, 1], d[:, 0, 1] + d[:, 1, 0]], axis=1)  # Voigt, eng.
+    dv[~cells] = 0.0
+    per_disk = np.repeat(dv, b.nd_np, axis=0)  # (n, 3)
+    return cells, np.einsum("nka,na->nk", b.sens_np, per_disk)
 
 
 def solve_step(batch, dE, mask=None, give_up: int | None = None) -> StepReport:
@@ -562,9 +625,12 @@ def _begin(batch, dE, m) -> None:
 def _solve_whole(batch, dE, m, restarts) -> StepReport:
     """The masked cells from their committed state under their whole step strain
     (``restarts``: (C,) bool, the cells allowed to restart)."""
+    restored = np.isin(np.arange(batch.C), list(batch._pre_restart))
+    batch.sens_ok &= ~restored  # their sensitivity belonged to a restarted reference
     batch._restore_cells(m)  # a re-solve starts from the committed state, not a restart
+    pred = predictor_of(batch, np.broadcast_to(dE, (batch.C, 2, 2)), m)
     _begin(batch, dE, m)
-    return _restart_stalled(batch, m, equilibrate(batch, m), restarts)
+    return _restart_stalled(batch, m, equilibrate(batch, m, predictor=pred), restarts)
 
 
 def _restart_stalled(batch, m, rep: StepReport, restarts=True) -> StepReport:
@@ -608,6 +674,7 @@ def _substep_cells(batch, dE, m, give_up: int | None = None) -> StepReport:
     """
     b = batch
     b._restore_cells(m)
+    b.sens_ok &= ~m  # the sub-steps fold their trials: new references
     b.set_active(m)
     kst.zero_trial(b.d_cell, b.active, b.du, b.serial)  # the whole step's du is no guess for a part
     if _worth_compacting(b, m):
@@ -727,6 +794,8 @@ def tangent(batch, mask=None) -> np.ndarray:
     b.tangent_relres = np.zeros(b.C)  # worst relative residual of the three solves (NaN kept)
     b.tangent_direct = np.zeros(b.C, dtype=bool)  # cells solved by sparse LU (some direction)
     factors = {}  # cell -> (K_T, its LU) or None (singular), for the three directions
+    sens_ok = mask.copy()  # cells whose three solves converged: their du/dE is kept
+    warm = mask & b.sens_ok if b.sens_np is not None else None
     for a in range(3):
         relres = np.zeros(b.C)
         b.upload(b.dEdir, np.broadcast_to(VOIGT_UNITS[a], (b.C, 2, 2)))
@@ -738,16 +807,18 @@ def tangent(batch, mask=None) -> np.ndarray:
                         zero, rhs, b.serial)
         kk.lincomb(b.d_cell, b.active, _scal(b, -1.0), rhs, _scal(b, 0.0, "b"), rhs, rhs,
                    b.serial)  # -gather
+        x0, shrink = _warm_start(b, op, rhs, warm, a)  # solve for x - x0 if warm
+        rtol_c = rtol / shrink  # |rhs - K x0| = shrink |rhs|: the same |K x - rhs|
         ok = np.zeros(b.C, dtype=bool)
         if sym.any():
-            kr = pcg(b, op, rhs, x, sym, rtol, TANGENT_KRYLOV * st.max_krylov)
+            kr = pcg(b, op, rhs, x, sym, rtol_c, TANGENT_KRYLOV * st.max_krylov)
             ok |= kr.converged
             relres = np.where(sym, kr.relres, relres)
         # non-symmetric cells, and symmetric ones whose K_T is indefinite (PCG failed)
         rest = mask & ~ok
         if rest.any():
             # long solves: shared out to the threads even in a serial batch
-            kr = bicgstab(b, op, rhs, x, rest, rtol, TANGENT_KRYLOV * st.max_krylov,
+            kr = bicgstab(b, op, rhs, x, rest, rtol_c, TANGENT_KRYLOV * st.max_krylov,
                           parallel_cells=not b.serial or int(rest.sum()) >= 2)
             ok |= kr.converged
             relres = np.where(rest, kr.relres, relres)
@@ -756,22 +827,63 @@ def tangent(batch, mask=None) -> np.ndarray:
         direct = mask & ~ok
         if st.tangent_lu and direct.any():
             used, relres = _direct_solves(b, rhs, x, direct, relres, factors)
-            ok |= direct & (relres <= rtol)
+            ok |= direct & (relres <= rtol_c)
             b.tangent_direct |= used
+        relres = relres * shrink  # relative to |rhs| again
+        if x0 is not None:
+            xs = b.host(x)
+            xs += x0.astype(xs.dtype)
+            b.upload(x, xs)
         b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
         b.tangent_relres = np.where(relres <= b.tangent_relres, b.tangent_relres, relres)
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x, b.serial)
+        if b.sens_np is None:
+            b.sens_np = np.zeros((b.n, 3, 3))
+        rows = np.repeat(mask, b.nd_np)
+        b.sens_np[rows, :, a] = b.host(x)[rows]  # du/dE_a: the next solve's predictor
+        sens_ok &= ok
         ks.jacobian_response(b.M, b.d_cell, b.active, b.dEdir, 1, b.e_cnt, b.e_j, b.e_own,
                              b.l0vec, b.kt_J, x, b.qc, b.serial)
         ks.cell_stress_linear(b.M, b.d0, b.nd, b.active, b.H0, b.dE, b.dEdir, b.e_cnt, b.e_j,
                               b.e_own, b.status, b.N, b.T, b.nvec, b.lvec, b.l0vec, b.sigma, x,
                               b.qc, b.dsigma, b.serial)
         out[:, :, a] = tensor_to_voigt_stress(b.host(b.dsigma).astype(np.float64))
+    b.sens_ok = np.where(mask, sens_ok, b.sens_ok)
     # the residual scratch was overwritten: restore it
     update_contacts(b, mask)
     out[~mask] = 0.0
     return out
+
+
+def _warm_start(b, op, rhs, warm, a):
+    """Make ``rhs`` the residual rhs - K x0 of the last tangent's solution x0 (direction
+    ``a``) for the cells of ``warm`` ((C,) bool or None); returns (x0 (n, 3) or None,
+    shrink (C,) = |rhs - K x0| / |rhs|, 1 where not warm). A cell whose x0 does not lower
+    the residual starts at zero."""
+    one = np.ones(b.C)
+    if warm is None or not warm.any():
+        return None, one
+    rows = np.repeat(warm, b.nd_np)
+    x0 = np.zeros((b.n, 3))
+    x0[rows] = b.sens_np[rows, :, a]
+    v, y = b.work["p"], b.work["q"]
+    b.upload(v, x0)
+    b.set_active(warm)
+    op.apply(v, y)
+    r = b.host(rhs).astype(np.float64)
+    r0 = r - b.host(y).astype(np.float64)
+    starts = np.concatenate([[0], np.cumsum(b.nd_np)[:-1]])
+    n_r = np.sqrt(np.add.reduceat((r * r).sum(axis=1), starts))
+    n_r0 = np.sqrt(np.add.reduceat((r0 * r0).sum(axis=1), starts))
+    use = warm & (n_r0 < n_r)
+    if not use.any():
+        return None, one
+    rows = np.repeat(use, b.nd_np)
+    x0[~rows] = 0.0
+    r[rows] = r0[rows]
+    b.upload(rhs, r)
+    return x0, np.where(use, n_r0 / np.where(n_r > 0, n_r, 1.0), 1.0)
 
 
 def _direct_solves(b, rhs, x, cells, relres, factors):

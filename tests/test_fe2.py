@@ -336,7 +336,10 @@ def test_a_failed_cell_tangent_falls_back_to_its_committed_one(ti_runtime):
     mat.revert()
     mat.batch.tangent = broken
     s2, t2 = mat.trial(2 * E)
-    assert np.array_equal(t2[1], t1[1]) and np.array_equal(t2[0], t_ok[0]), (t2, t1, t_ok)
+    # cell 0's fresh tangent: the re-solve starts from the predictor of the first solve at
+    # 2 E, so it is the same tangent to the solves' tolerance, not to the bit
+    assert np.array_equal(t2[1], t1[1]), (t2, t1)
+    assert np.allclose(t2[0], t_ok[0], rtol=0, atol=1e-5 * np.abs(t_ok[0]).max()), (t2, t_ok)
     assert mat.stats.tangent_fallbacks == 1 and np.all(np.isfinite(s2))
 
 

@@ -331,7 +331,7 @@ def test_carry_substep_starts_a_load_step_at_twice_the_last_substep(ti_runtime, 
     """``[solver] carry_substep``: where every sub-step longer than a quarter of a load step
     fails, each load step after the first starts at half a step (twice its predecessor's
     last quarter) instead of the whole step: one failed trial fewer per load step, the
-    same converged sub-steps, so the same CSV rows. A run stopped after step 2 resumes with
+    same converged sub-steps, so the same CSV rows (to the cells' tolerance). A run stopped after step 2 resumes with
     the carried size from its checkpoint (the same trials as the run that was not)."""
     import macro.solver as ms
     from taichi_gem.cmd_run import run_scene
@@ -360,8 +360,10 @@ def test_carry_substep_starts_a_load_step_at_twice_the_last_substep(ti_runtime, 
     assert list(runs["on"][2]) == [4, 3, 3, 3], runs
     assert runs["on"][0] == runs["off"][0] - 3, runs
     for name in ("load_displacement.csv", "reactions.csv"):
-        a, b = (tmp_path / "off" / name).read_text(), (tmp_path / "on" / name).read_text()
-        assert a == b, f"{name} with carry_substep differs:\n{a}\n{b}"
+        # the same sub-steps to the cells' tolerance: the trials skipped leave other
+        # predictors (solver.predictor_of), so not the same bits
+        (ha, a), (hb, b) = read_csv(tmp_path / "off" / name), read_csv(tmp_path / "on" / name)
+        assert ha == hb and np.allclose(a, b, rtol=1e-9, atol=1e-12), f"{name} differs:\n{a}\n{b}"
 
     scene = load_scene(tmp_path / "on.toml")
     del calls[:]

@@ -130,14 +130,14 @@ def test_a_sub_stepped_batch_gives_the_same_bits(ti_runtime, monkeypatch):
     from taichi_gem.relax import relax
 
     cells = [jammed_hex(6, 6, seed=3), jammed_hex(8, 6, seed=8), jammed_hex(6, 6, seed=6)]
-    settings = SolverSettings(max_substeps=8, compact_fraction=0.9, max_newton=40)
+    settings = SolverSettings(max_substeps=2, compact_fraction=0.9, max_newton=25)
     out = {}
     for fast in (True, False):
         monkeypatch.setattr(backend, "FAST_LAUNCH", fast)
         b = CellBatch(cells, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0), settings)
         assert b.solve(np.zeros((2, 2))).all_converged
         b.commit()
-        rep = b.solve(1e-2 * np.array([[1.0, 0.8], [0.8, -2.0]]))
+        rep = b.solve(2e-2 * np.array([[1.0, 0.8], [0.8, -2.0]]))
         got = [b.stress_voigt(), rep.iterations, rep.converged, rep.substeps, b.tangent()]
         b.revert()
         du = b.du.to_numpy()

@@ -1,0 +1,121 @@
+"""The cell solver's start and stall levers (docs/decisions/cell-newton-stragglers.md):
+the linearised predictor du += X (dE - dE_trial) from the tangent's condensation solves,
+the tangent's warm start from the last X, the checkpointed X, and the early relaxation of a
+cell that cycles between contact states."""
+
+import numpy as np
+import pytest
+
+from conftest import PRECISION
+from taichi_gem.params import ContactParams
+
+F64 = pytest.mark.skipif(PRECISION != "float64", reason="iteration counts and second-order "
+                         "residuals are float64 properties (float32's floor is 100 eps kn L)")
+STEP = np.array([[1.5e-4, 0.0], [0.0, -5e-4]])  # a biaxial-like compression step
+PARAMS = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
+
+
+def cell(n=1):
+    from taichi_gem.batch import CellBatch
+    from taichi_gem.packing import read_packing
+
+    return CellBatch([read_packing("taichi_gem/data/rve200.csv")] * n, PARAMS)
+
+
+def loaded(steps=2, tangent=True):
+    """A 200-disk cell after ``steps`` committed compression steps, with its tangent (the
+    predictor's X) unless ``tangent`` is False."""
+    b = cell()
+    for _ in range(steps):
+        assert b.solve(STEP).all_converged
+        if tangent:
+            b.tangent()
+        b.commit()
+    return b
+
+
+@F64
+def test_the_predicted_start_saves_newton_iterations_and_reaches_the_same_state(
+        ti_runtime, monkeypatch):
+    from taichi_gem import solver
+
+    b = loaded()
+    state = b.state_dict()
+    rep = b.solve(0.2 * STEP)
+    assert rep.all_converged and b.predicted_np[0]
+    with_pred, s_pred = int(rep.iterations[0]), b.stress_voigt()
+    b.revert()
+    b.load_state(state)
+    monkeypatch.setattr(solver, "predictor_of", lambda *a: None)
+    rep = b.solve(0.2 * STEP)
+    assert rep.all_converged
+    without, s_plain = int(rep.iterations[0]), b.stress_voigt()
+    assert with_pred <= 0.6 * without, (with_pred, without)
+    # two equilibria of the same step map to tol_eq: the same stress to ~1e-7
+    assert np.abs(s_pred - s_plain).max() <= 1e-6 * np.abs(s_plain).max(), (s_pred, s_plain)
+
+
+@F64
+def test_the_predicted_start_residual_is_a_small_part_of_the_affine_one(ti_runtime,
+                                                                         monkeypatch):
+    """From an equilibrium with its tangent, the start du = X dE leaves a residual of a few
+    per cent of the affine start's (X is the derivative at the last trial state, solved
+    to tangent_rtol: first order in dE with a small constant), at every step size."""
+    from taichi_gem import solver
+
+    b = loaded()
+    state = b.state_dict()
+    start = {}
+    for pred in (True, False):
+        if not pred:
+            monkeypatch.setattr(solver, "predictor_of", lambda *a: None)
+        for h in (1e-4, 1e-6):
+            b.load_state(state)
+            b.solve(h / 5e-4 * STEP)
+            start[pred, h] = b.last_history[0][0][0]  # residual ratio at the start
+            b.revert()
+    for h in (1e-4, 1e-6):
+        assert start[True, h] <= 0.05 * start[False, h], start
+
+
+def test_the_warm_tangent_equals_the_cold_one(ti_runtime, monkeypatch):
+    """The condensation solves started from the last tangent's solution give the tangent
+    the cold ones give, to the solves' tolerance (tangent_rtol 1e-6: C to ~2e-7)."""
+    from taichi_gem import solver
+
+    b = loaded()
+    b.solve(STEP)
+    warm = b.tangent()
+    monkeypatch.setattr(solver, "_warm_start", lambda b, op, rhs, w, a: (None, np.ones(b.C)))
+    cold = b.tangent()
+    assert np.abs(warm - cold).max() <= 2e-6 * np.abs(cold).max(), (warm, cold)
+
+
+def test_a_checkpoint_carries_the_predictor(ti_runtime):
+    """A batch restored from a state_dict solves the next step to the same bits as the
+    batch it was taken from (the predictor's X goes with the committed state)."""
+    a = loaded()
+    b = cell()
+    b.load_state(a.state_dict())
+    assert b.sens_ok.all()
+    ra, rb = a.solve(STEP), b.solve(STEP)
+    assert np.array_equal(ra.iterations, rb.iterations)
+    assert np.array_equal(a.stress_voigt(), b.stress_voigt())
+    assert np.array_equal(a.tangent(), b.tangent())
+
+
+@F64
+def test_a_cycling_cell_is_relaxed_at_its_second_escape(ti_runtime, monkeypatch):
+    """The shipped 200-disk cell's fourth compression step cycles between contact states
+    (rejected steps, escapes); relaxed after its second escape it converges in half the
+    Newton iterations of the 25-iteration window alone."""
+    from taichi_gem import solver
+
+    its = {}
+    for rule, escapes in (("cycle", solver.CYCLE_ESCAPES), ("window", 10**9)):
+        monkeypatch.setattr(solver, "CYCLE_ESCAPES", escapes)
+        b = loaded(3, tangent=False)  # no predictor: the affine start
+        rep = b.solve(STEP)
+        assert rep.all_converged and rep.relaxation_steps[0] > 0, (rule, rep)
+        its[rule] = int(rep.iterations[0])
+    assert its["cycle"] <= 0.6 * its["window"], its
