@@ -82,14 +82,11 @@ class SolverSettings:
         failed one step); the outer tolerance tol_eq alone sets the accuracy.
     tangent_rtol : float
         Relative residual of the three condensation solves for the tangent C (default
-        1e-8: C to about 1e-9 of its size). 1e-5 gives C to 1e-6 (measured: 9.8e-7
-        against a 1e-12 solve, 200-disk cell after two mixed steps) in 30 % less time
-        (512 cells: 3.75 s vs 5.36 s per tangent, against 2.9 s for the equilibrium
-        solve), with the same macro Newton counts where no step is cut. It is not the
-        default because, through different bisections, it moves the examples' curves:
-        the README biaxial run 18 % faster, its deviators within 1.4 %, but the reduced
-        bending's post-peak load by 15 % (docs/benchmarks.md). Scene key ``[cells]
-        tangent_rtol``.
+        1e-6: C to about 2e-7 of its size, measured against a 1e-12 solve on 200-disk
+        cells after mixed steps; 1e-8 gives 2e-9 at 1.2x the tangent's time). The solves
+        start from the last tangent's solution (``solver._warm_start``), whose result is
+        also the next solve's predictor (docs/decisions/cell-newton-stragglers.md).
+        Scene key ``[cells] tangent_rtol``.
     tangent_lu : bool
         A cell whose Krylov condensation solves miss ``tangent_rtol`` is solved again by a
         sparse LU of its assembled K_T (:func:`taichi_gem.solver.tangent`). Off by default:
@@ -129,7 +126,9 @@ class SolverSettings:
         of kn): the value a cell starts a solve with and returns to near equilibrium.
     max_relax : int
         Pseudo-dynamic (FIRE) relaxations a stalled cell gets per solve before it is
-        reported stalled (0 switches the fallback off).
+        reported stalled (0 switches the fallback off). A cell is stalled after 25 outer
+        iterations without tenfold progress, or after 6 once it has escaped twice
+        (``solver.CYCLE_WINDOW``): it cycles between contact states.
     relax_steps : int
         Largest number of pseudo-time steps of one relaxation.
     floor_relax, floor_relax_steps : int
