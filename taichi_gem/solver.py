@@ -436,12 +436,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
         # more dissipative pseudo-time step); one that did shrinks it (SER)
         worse = go & (bad_new | ((b.merit_np > merit) & ~escape))
         if worse.any():
-            b.set_active(worse)
-            kk.lincomb(b.d_cell, b.active, _scal(b, 0.0), b.du, _scal(b, 1.0, "b"),
-                       b.du_prev, b.du, b.serial)
-            update_contacts(b, worse)
-            r3, b3 = _ratios(b, worse)
-            new[worse], bad_new[worse] = r3[worse], b3[worse]
+            _undo(b, worse, new, bad_new)
             _damp(worse, sigma)
         # even the shortest pseudo-time step fails at a local minimum of the merit that
         # is not an equilibrium: restart from Newton and take the next step regardless
@@ -473,6 +468,17 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
                       b.rebuilds - rebuilds0, fire)
 
 
+def _undo(b, cells, ratio, bad) -> None:
+    """du = du_prev for ``cells`` ((C,) bool), their contacts and ``ratio`` / ``bad``
+    ((C,), updated in place for those cells) with it."""
+    b.set_active(cells)
+    kk.lincomb(b.d_cell, b.active, _scal(b, 0.0), b.du, _scal(b, 1.0, "b"), b.du_prev, b.du,
+               b.serial)
+    update_contacts(b, cells)
+    r, bd = _ratios(b, cells)
+    ratio[cells], bad[cells] = r[cells], bd[cells]
+
+
 def _apply_predictor(b, act, predictor, ratio, bad) -> None:
     """Start the cells of ``predictor`` = (cells (C,) bool, (n, 3) increments) at du +
     increment, where that lowers their residual 2-norm (else they keep du); ``ratio``
@@ -496,12 +502,7 @@ def _apply_predictor(b, act, predictor, ratio, bad) -> None:
     r1, b1 = _ratios(b, use)
     worse = use & (b1 | (b.merit_np > merit))
     if worse.any():
-        b.set_active(worse)
-        kk.lincomb(b.d_cell, b.active, _scal(b, 0.0), b.du, _scal(b, 1.0, "b"),
-                   b.du_prev, b.du, b.serial)
-        update_contacts(b, worse)
-        r2, b2 = _ratios(b, worse)
-        r1[worse], b1[worse] = r2[worse], b2[worse]
+        _undo(b, worse, r1, b1)
     ratio[use], bad[use] = r1[use], b1[use]
     b.predicted_np = use & ~worse
 
