@@ -32,9 +32,7 @@ EXAMPLES = ("biaxial", "bending")
 # bisect with the whole mesh than to sub-step in every trial (docs/cell_solver.md); the
 # macro tolerance and backtracking stay as they were measured for it (the full scene's
 # rtol 3e-4 and backtracks 3 are for the 512-point mesh, see biaxial.toml)
-REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64, "cell_substeps": 1, "rtol": 1e-6,
-           "backtracks": 0, "max_strain_growth": 0.0, "carry_substep": False,
-           "path_following": 0}
+REDUCED = {"nx": 1, "ny": 2, "steps": 12, "disks": 64, "rtol": 1e-6}
 REDUCED_BENDING = {"nx": 4, "ny": 1}  # the load steps stay: the curve needs them
 
 
@@ -81,13 +79,7 @@ def biaxial_scene(pressure: float, packing: str, full: bool, size=None) -> dict:
     if size is None and not full:
         size = (REDUCED["nx"], REDUCED["ny"], REDUCED["steps"])
     if not full:
-        data["solver"]["cell_substeps"] = REDUCED["cell_substeps"]
         data["solver"]["rtol"] = REDUCED["rtol"]
-        data["solver"]["backtracks"] = REDUCED["backtracks"]
-        data["solver"]["max_strain_growth"] = REDUCED["max_strain_growth"]
-        data["solver"]["carry_substep"] = REDUCED["carry_substep"]
-        data["solver"]["path_following"] = REDUCED["path_following"]
-        data["cells"]["tangent_lu"] = False
     if size is not None:
         n_full = data["path"]["steps"]
         data["mesh"]["nx"], data["mesh"]["ny"], data["path"]["steps"] = (int(v) for v in size)

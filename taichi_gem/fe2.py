@@ -161,10 +161,15 @@ class CellStats:
 # failed on their own, were abandoned unsolved, cut their step into sub-steps or were
 # accepted loose, the largest cell iteration count, the first failed Gauss point (-1), that
 # cell's residual (largest disk residual over its mean contact force; nan if none failed)
-# and the largest residual of the cells accepted loose (0 if none).
+# and the largest residual of the cells accepted loose (0 if none); then the cells' Newton
+# iterations and matrix-vector products (two per BiCGSTAB iteration of the equilibrium
+# solves, sub-steps included) as median and 95th percentile over the cells, the largest
+# matrix-vector count, and the seconds of the trial spent in the tangent.
 TRIAL_COLUMNS = ("trial", "wall_s", "max_step_strain", "ok", "failed_cells",
                  "abandoned_cells", "substepped_cells", "loose_cells", "max_cell_iterations",
-                 "first_failed_gp", "first_failed_residual", "max_loose_residual")
+                 "first_failed_gp", "first_failed_residual", "max_loose_residual",
+                 "median_cell_iterations", "p95_cell_iterations", "median_cell_matvecs",
+                 "p95_cell_matvecs", "max_cell_matvecs", "tangent_s")
 
 # A cell tangent whose condensation solves end above this relative residual is not used
 # (CellMaterial.trial falls back to the committed one). Below it the tangent is still a
@@ -235,6 +240,7 @@ class CellMaterial:
         self.last_report = None
         self._trial_stress: np.ndarray | None = None
         self.trial_log = None  # callable(record) after every trial (see trial)
+        self._last_tangent_s = 0.0  # the last trial's tangent time (trial log)
         self._trial_tangent: np.ndarray | None = None
         self.committed_tangent: np.ndarray | None = None
         if prepare:
@@ -270,6 +276,7 @@ class CellMaterial:
         rep = self.last_report
         failed, left = _failed_and_abandoned(rep)
         subs = rep.substeps if rep.substeps is not None else np.ones(self.n_gp)
+        mv = 2 * np.asarray(rep.krylov_iterations)
         self.trial_log({
             "trial": self.stats.trials, "wall_s": time.perf_counter() - t0,
             "max_step_strain": float(np.abs(E_step).max(initial=0.0)), "ok": int(ok),
@@ -280,7 +287,13 @@ class CellMaterial:
             "first_failed_gp": int(failed[0]) if failed.size else -1,
             "first_failed_residual": float(rep.residual[failed[0]]) if failed.size else np.nan,
             "max_loose_residual": float(np.max(rep.residual[(rep.error & ERR_LOOSE) != 0],
-                                               initial=0.0))})
+                                               initial=0.0)),
+            "median_cell_iterations": float(np.median(rep.iterations)),
+            "p95_cell_iterations": float(np.percentile(rep.iterations, 95)),
+            "median_cell_matvecs": float(np.median(mv)),
+            "p95_cell_matvecs": float(np.percentile(mv, 95)),
+            "max_cell_matvecs": int(np.max(mv, initial=0)),
+            "tangent_s": self._last_tangent_s})
 
     def _trial(self, E_step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Re-solve every cell from its committed state under the step strain ``E_step``.
@@ -312,6 +325,7 @@ class CellMaterial:
         b = self.batch
         self.stats.trials += 1
         t0 = time.perf_counter()
+        self._last_tangent_s = 0.0
         rep = b.solve(voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
         t1 = time.perf_counter()
         self.stats.solve_s += t1 - t0
@@ -325,7 +339,8 @@ class CellMaterial:
             raise MaterialFailure(self.stats.last_failure)
         stress = b.stress_voigt()
         tangent = b.tangent()
-        self.stats.tangent_s += time.perf_counter() - t1
+        self._last_tangent_s = time.perf_counter() - t1
+        self.stats.tangent_s += self._last_tangent_s
         if np.any(b.err_np & ERR_KRYLOV):
             self.stats.tangent_warnings += 1
         self.stats.tangent_direct += int(np.count_nonzero(b.tangent_direct))

@@ -88,12 +88,10 @@ class SolverSettings:
         also the next solve's predictor (docs/decisions/cell-newton-stragglers.md).
         Scene key ``[cells] tangent_rtol``.
     tangent_lu : bool
-        A cell whose Krylov condensation solves miss ``tangent_rtol`` is solved again by a
-        sparse LU of its assembled K_T (:func:`taichi_gem.solver.tangent`). Off by default:
-        the exact tangent changes the macro Newton iterates, and through them the path of
-        brittle and collapsing cells (the reduced 0.2 MPa biaxial example then fails at
-        load step 12; measured 2026-12-17). The full biaxial scene turns it on. Scene key
-        ``[cells] tangent_lu``.
+        A cell whose Krylov condensation solves miss ``tangent_rtol`` (a collapsing cell:
+        K_T near-singular or indefinite) is solved again by a sparse LU of its assembled
+        K_T (:func:`taichi_gem.solver.tangent`), so its tangent stays the consistent one.
+        On by default; scene key ``[cells] tangent_lu``.
     max_newton : int
         Outer (projection / residual) iterations per step before a cell is declared
         not converged.
@@ -175,7 +173,7 @@ class SolverSettings:
     tol_stall: float = 1e-3
     pcg_rtol: float = 0.3
     tangent_rtol: float = 1e-6
-    tangent_lu: bool = False
+    tangent_lu: bool = True
     max_newton: int = 200
     max_krylov: int = 100
     skin: float = 0.2

@@ -118,7 +118,7 @@ class CellSpec:
     max_newton: int = 200
     pcg_rtol: float = 0.3
     tangent_rtol: float = 1e-6
-    tangent_lu: bool = False
+    tangent_lu: bool = True
 
 
 @dataclass(frozen=True)
@@ -133,14 +133,14 @@ class SolverSpec:
     initial_imbalance: float = 0.05
     rescue_restarts: int = 10
     rescue_substeps: int = 8
-    rescue_tol_stall: float = 0.0
-    cell_substeps: int = 1
+    rescue_tol_stall: float = 0.05
+    cell_substeps: int = 8
     cell_restarts: int = 0
-    backtracks: int = 0
-    max_strain_growth: float = 0.0
+    backtracks: int = 3
+    max_strain_growth: float = 2.0
     strain_tol: float = 0.0
-    path_following: int = 0
-    carry_substep: bool = False
+    path_following: int = 40
+    carry_substep: bool = True
 
 
 @dataclass(frozen=True)
@@ -434,7 +434,7 @@ def _cells(source, data, base: Path) -> CellSpec:
                        check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
         tangent_rtol=t.get("tangent_rtol", "float", 1e-6, "(of the condensation residual)",
                            check=lambda v: 0 < v < 1, problem="must lie in (0, 1)"),
-        tangent_lu=t.get("tangent_lu", "bool", False),
+        tangent_lu=t.get("tangent_lu", "bool", True),
     )
     if spec.tol_stall < spec.tol_eq:
         t.fail("tol_stall", spec.tol_stall, f"must be at least tol_eq = {spec.tol_eq:g}")
@@ -460,19 +460,19 @@ def _solver(source, data) -> SolverSpec:
                                 *_within(0, 1)),
         rescue_restarts=t.get("rescue_restarts", "int", 10, "restarts", *_within(0, 100)),
         rescue_substeps=t.get("rescue_substeps", "int", 8, "sub-steps", *_within(1, 64)),
-        rescue_tol_stall=t.get("rescue_tol_stall", "float", 0.0, "(of the mean contact force)",
+        rescue_tol_stall=t.get("rescue_tol_stall", "float", 0.05, "(of the mean contact force)",
                                check=lambda v: 0 <= v < 1, problem="must lie in [0, 1) (0: off)"),
-        cell_substeps=t.get("cell_substeps", "int", 1, "sub-steps", *_within(1, 64)),
+        cell_substeps=t.get("cell_substeps", "int", 8, "sub-steps", *_within(1, 64)),
         cell_restarts=t.get("cell_restarts", "int", 0, "restarts", *_within(0, 100)),
-        backtracks=t.get("backtracks", "int", 0, "halvings", *_within(0, 10)),
-        max_strain_growth=t.get("max_strain_growth", "float", 0.0, "(of the predictor's)",
+        backtracks=t.get("backtracks", "int", 3, "halvings", *_within(0, 10)),
+        max_strain_growth=t.get("max_strain_growth", "float", 2.0, "(of the predictor's)",
                                 check=lambda v: v == 0 or v >= 1,
                                 problem="must be 0 (off) or >= 1"),
         strain_tol=t.get("strain_tol", "float", 0.0, "(of the largest step strain)",
                          check=lambda v: 0 <= v < 1, problem="must lie in [0, 1) (0: off)"),
-        path_following=t.get("path_following", "int", 0, "controlled sub-steps",
+        path_following=t.get("path_following", "int", 40, "controlled sub-steps",
                              *_within(0, 10000)),
-        carry_substep=t.get("carry_substep", "bool", False),
+        carry_substep=t.get("carry_substep", "bool", True),
     )
     t.done()
     return spec

@@ -507,12 +507,26 @@ def _apply_predictor(b, act, predictor, ratio, bad) -> None:
     b.predicted_np = use & ~worse
 
 
+def _holding_bonds(b) -> np.ndarray:
+    """(C,) bool: cells with a bond that holds in the committed state."""
+    live = np.arange(b.M)[None, :] < b.host(b.e_cnt)[:, None]
+    per_disk = np.any(live & (b.entries(b.bond0) == kc.BOND_HOLDS), axis=1)
+    return np.logical_or.reduceat(per_disk, b.d0_np)
+
+
 def predictor_of(b, dE, m):
     """The linearised fluctuation step du += X (dE - dE_trial) of the masked cells that
-    have a sensitivity X (the tangent's condensation solves), as (cells, (n, 3)) or None."""
+    have a sensitivity X (the tangent's condensation solves), as (cells, (n, 3)) or None.
+
+    Not for cells with bonds that hold: the extrapolated start of a brittle cell near its
+    strength leads the iteration to the branch where bonds have broken, an equilibrium the
+    loading path has not reached yet (the reduced bending beam cracked a load step early,
+    docs/decisions/cell-newton-stragglers.md)."""
     if b.sens_np is None:
         return None
     cells = m & b.sens_ok
+    if b.features.bonds and cells.any():
+        cells &= ~_holding_bonds(b)
     if not cells.any():
         return None
     d = np.asarray(dE, dtype=np.float64) - b.dE_np

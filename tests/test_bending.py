@@ -40,6 +40,10 @@ def test_linear_then_jagged_loading_and_unloading_to_zero_load(bending):
     np.testing.assert_allclose(R[1:5] / u[1:5], k0, rtol=5e-3)
     dR = np.diff(R[:peak + 1])
     assert np.any(dR < -0.05 * R.max()), f"no drop in the loading curve: {R[:peak + 1]}"
+    # the first crack where a four times finer load path puts it: that path rises to 0.066
+    # N/mm at U = 0.181 mm, these ten steps to 0.0626 at 0.175 mm; cells started from the
+    # extrapolated fluctuation cracked a step early, at 0.0598 (solver.predictor_of)
+    assert R[:peak + 1].max() >= 0.061, R[:peak + 1]
     assert R[-1] <= 1e-3 * R[peak], R[-1]
     assert u[-1] > 0.1 * u[peak], f"no residual displacement: {u[-1]} of {u[peak]}"
     assert np.all(np.abs(np.diff(lam[peak:])) <= 0.1 + 1e-12), "unloading steps > loading steps"

@@ -254,11 +254,19 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
     assert thead[:3] == ["load_step", "trial", "wall_s"] and trials.shape[0] >= 4, trials
     assert set(trials[:, 0].astype(int)) == {0, 1, 2, 3, 4} and np.all(trials[:, 4] == 1)
     _, trials_part = read_csv(part / "trials.csv")
-    same = [i for i, c in enumerate(thead) if c not in ("trial", "wall_s")]
+    same = [i for i, c in enumerate(thead) if c not in ("trial", "wall_s", "tangent_s")]
     assert np.array_equal(trials_part[:, same], trials[:, same], equal_nan=True), \
         (trials_part, trials)
-    assert thead[-3:] == ["first_failed_gp", "first_failed_residual", "max_loose_residual"]
-    assert np.all(np.isnan(trials[:, -2])) and np.all(trials[:, -1] >= 0), trials
+    col = {c: trials[:, thead.index(c)] for c in thead}
+    assert np.all(np.isnan(col["first_failed_residual"])), trials
+    assert np.all(col["max_loose_residual"] >= 0), trials
+    # the cells' work per trial: median <= 95th percentile <= largest
+    assert np.all(col["median_cell_iterations"] <= col["p95_cell_iterations"])
+    assert np.all(col["p95_cell_iterations"] <= col["max_cell_iterations"])
+    assert np.all(col["median_cell_matvecs"] <= col["p95_cell_matvecs"])
+    assert np.all(col["p95_cell_matvecs"] <= col["max_cell_matvecs"])
+    assert np.all(col["max_cell_matvecs"][col["max_cell_iterations"] > 0] > 0), trials
+    assert np.all((col["tangent_s"] > 0) & (col["tangent_s"] < col["wall_s"])), trials
     # the sub-step log: one row per committed sub-step, the last of each load step that
     # step's row of load_displacement.csv; none controlled (no path following here)
     shead, subs = read_csv(full / "substeps.csv")
@@ -347,8 +355,8 @@ def test_carry_substep_starts_a_load_step_at_twice_the_last_substep(ti_runtime, 
 
     monkeypatch.setattr(ms, "solve_step", fail_beyond_a_quarter)
     runs = {}
-    for name, text in (("off", TINY), ("on", TINY.replace("[solver]",
-                                                          "[solver]\ncarry_substep = true"))):
+    for name, text in (("off", TINY.replace("[solver]", "[solver]\ncarry_substep = false")),
+                       ("on", TINY)):  # on by default
         del calls[:]
         assert run_scene(load_scene(scene_file(tmp_path, text, f"{name}.toml")),
                          tmp_path / name).status == "finished"
@@ -418,7 +426,7 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     assert mat.batch.settings.tangent_rtol == 1e-5
     assert mat.batch.settings.tol_stall == 0.02 and mat.batch.settings.tangent_lu
     assert mat.batch.settings.max_restarts == 0, "restarts stay off until the rescue"
-    assert mat.rescue_substeps == 8 and mat.batch.settings.max_substeps == 1, "only in the rescue"
+    assert mat.rescue_substeps == 8 and mat.batch.settings.max_substeps == 8, "cell sub-steps on"
     text = TINY.replace("[solver]", "[solver]\ncell_substeps = 4\nrescue_substeps = 16\n"
                         "cell_restarts = 5")
     mat = build_problem(load_scene(scene_file(tmp_path, text, "sub.toml"))).material

@@ -3,6 +3,7 @@ the geometry drawn is checked in numpy, the PNGs for content, the specimen curve
 elasticity."""
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -227,26 +228,27 @@ def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
     assert q6 == pytest.approx(specimen_curves(folders[0])["q"][6], rel=1e-9, abs=1e-12)
 
 
-def test_the_reduced_biaxial_example_drops_the_full_scenes_big_run_settings():
-    """The full scene asks the settings its 512 Gauss points need (macro rtol 3e-4,
-    backtracks, the strain trust region, the LU tangents, the carried sub-step, path
-    following, the rescue's flow tolerance); the
-    reduced example (the README's) keeps the defaults its documented curves were run with."""
-    from taichi_gem.cmd_example import biaxial_scene
-    from taichi_gem.scene import parse_scene
+def test_the_biaxial_examples_share_one_retry_policy():
+    """The shipped scenes' [solver] holds at most rtol and max_bisections and their [cells]
+    only physics: the reduced example (the README's) and the full one (512 Gauss points)
+    run with the same defaults of every retry mechanism, only rtol differs."""
+    import tomllib
 
+    from taichi_gem.cmd_example import biaxial_scene, scene_path
+    from taichi_gem.scene import CELL_SOLVER_KEYS, parse_scene
+
+    for name in ("biaxial", "bending"):
+        data = tomllib.loads(scene_path(name).read_text())
+        assert set(data.get("solver", {})) <= {"rtol", "max_bisections"}, (name, data["solver"])
+        assert not set(data["cells"]) & set(CELL_SOLVER_KEYS), (name, data["cells"])
     full = parse_scene(biaxial_scene(0.2, "default", True), "full", ".")
     small = parse_scene(biaxial_scene(0.2, "default", False), "reduced", ".")
     assert (full.mesh.nx, full.mesh.ny, full.path.steps) == (8, 16, (24,))
-    assert (full.solver.rtol, full.solver.backtracks, full.solver.max_strain_growth,
-            full.cells.tangent_lu, full.solver.carry_substep,
-            full.solver.path_following) == (3e-4, 3, 2.0, True, True, 40)
     assert (small.mesh.nx, small.mesh.ny, small.path.steps) == (1, 2, (12,))
-    assert (small.solver.rtol, small.solver.backtracks, small.solver.max_strain_growth,
-            small.cells.tangent_lu, small.solver.cell_substeps,
-            small.solver.carry_substep, small.solver.path_following) == (1e-6, 0, 0.0, False,
-                                                                         1, False, 0)
-    # the rescue's last stage (flow within 5 % of the mean contact force) in both: it acts
-    # only where a run would otherwise end
-    assert full.solver.rescue_tol_stall == small.solver.rescue_tol_stall == 0.05
+    assert (full.solver.rtol, small.solver.rtol) == (3e-4, 1e-6)
+    assert replace(full.solver, rtol=0, utol=0) == replace(small.solver, rtol=0, utol=0)
+    assert full.cells.tangent_lu and small.cells.tangent_lu
+    assert (full.solver.backtracks, full.solver.max_strain_growth, full.solver.cell_substeps,
+            full.solver.carry_substep, full.solver.path_following,
+            full.solver.rescue_tol_stall) == (3, 2.0, 8, True, 40, 0.05)
     assert full.solver.strain_tol == 0.0

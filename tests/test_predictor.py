@@ -119,3 +119,20 @@ def test_a_cycling_cell_is_relaxed_at_its_second_escape(ti_runtime, monkeypatch)
         assert rep.all_converged and rep.relaxation_steps[0] > 0, (rule, rep)
         its[rule] = int(rep.iterations[0])
     assert its["cycle"] <= 0.6 * its["window"], its
+
+
+def test_a_bonded_cell_starts_from_its_plain_start(ti_runtime):
+    """A cell whose bonds hold is not started from the extrapolated fluctuation (it would
+    lead a brittle cell near its strength to its broken branch early)."""
+    from cells import jammed_hex
+
+    from taichi_gem.batch import CellBatch
+
+    b = CellBatch([jammed_hex(6, 6, seed=3)] * 2, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0,
+                                                                cn=0.1, ct=0.1))
+    b.bond_initial_contacts(zero_at_bonding=True)
+    assert b.solve(1e-4 * STEP).all_converged
+    b.tangent()
+    b.commit()
+    assert b.sens_ok.all()
+    assert b.solve(1e-4 * STEP).all_converged and not b.predicted_np.any()
