@@ -406,7 +406,12 @@ def test_one_huge_step_ends_converged_or_reports(ti_runtime):
     rep = b.solve(-0.02 * U22 + 0.02 * U12)
     assert np.all(np.isfinite(b.stress())), "NaN stress"
     if not rep.all_converged:
-        assert rep.error[0] != 0, "a failed cell must carry an error bit"
+        # reported as failed, with the reason, and not a cell that tol_stall accepts
+        from taichi_gem.kernels_neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+
+        err = int(rep.error[0])
+        assert err & ERR_NOT_CONVERGED, rep
+        assert err & ERR_NONFINITE or rep.residual[0] > b.settings.tol_stall, rep
     else:
         con = b.contacts(0)
         fbar = np.mean(np.hypot(con["N"], con["T"]))

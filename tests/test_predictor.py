@@ -136,3 +136,30 @@ def test_a_bonded_cell_starts_from_its_plain_start(ti_runtime):
     b.commit()
     assert b.sens_ok.all()
     assert b.solve(1e-4 * STEP).all_converged and not b.predicted_np.any()
+
+
+def test_a_predicted_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
+    """The predictor and the warm tangent are per cell: the shipped cell after two committed
+    steps with tangents, then a third step and its tangent, gives the same bits alone and
+    beside two other cells (which take other steps)."""
+    from cells import jammed_hex
+
+    from taichi_gem.batch import CellBatch
+    from taichi_gem.packing import read_packing
+
+    p = read_packing("taichi_gem/data/rve200.csv")
+    out = []
+    for packings in ([p], [jammed_hex(6, 6, seed=3), p, jammed_hex(8, 6, seed=8)]):
+        b = CellBatch(packings, PARAMS)
+        c = len(packings) // 2
+        steps = np.array([STEP * (1.0 + 0.5 * k) for k in range(len(packings))])
+        steps[c] = STEP
+        for _ in range(2):
+            assert b.solve(steps).all_converged
+            b.tangent()
+            b.commit()
+        rep = b.solve(steps)
+        assert rep.all_converged and b.predicted_np[c]
+        out.append((rep.iterations[c], b.stress_voigt()[c], b.tangent()[c]))
+    (i1, s1, t1), (i3, s3, t3) = out
+    assert i1 == i3 and np.array_equal(s1, s3) and np.array_equal(t1, t3), (out,)

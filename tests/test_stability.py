@@ -37,8 +37,14 @@ def _rve200():
 def _converged_or_flagged(b, rep, what):
     assert np.all(np.isfinite(b.stress())), f"{what}: NaN stress"
     assert np.all(np.isfinite(rep.residual)), f"{what}: NaN residual"
+    from taichi_gem.kernels_neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+
     bad = ~np.asarray(rep.converged, dtype=bool)
-    assert np.all(np.asarray(rep.error)[bad] != 0), f"{what}: a failed cell without error bits"
+    err = np.asarray(rep.error)[bad]
+    assert np.all(err & ERR_NOT_CONVERGED), f"{what}: a failed cell not marked not converged"
+    # a failed cell is one that tol_stall does not accept (or one gone non-finite)
+    within = np.asarray(rep.residual)[bad] <= b.settings.tol_stall
+    assert not np.any(within & ((err & ERR_NONFINITE) == 0)), f"{what}: failed within tol_stall"
     return not bad.any()
 
 
