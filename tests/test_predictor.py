@@ -6,10 +6,10 @@ cell that cycles between contact states."""
 import numpy as np
 import pytest
 
-from conftest import PRECISION
+from conftest import PRECISION, tol
 from taichi_gem.params import ContactParams
 
-F64 = pytest.mark.skipif(PRECISION != "float64", reason="iteration counts and second-order "
+F64 = pytest.mark.skipif(PRECISION != "float64", reason="iteration counts and start "
                          "residuals are float64 properties (float32's floor is 100 eps kn L)")
 STEP = np.array([[1.5e-4, 0.0], [0.0, -5e-4]])  # a biaxial-like compression step
 PARAMS = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
@@ -88,7 +88,8 @@ def test_the_warm_tangent_equals_the_cold_one(ti_runtime, monkeypatch):
     warm = b.tangent()
     monkeypatch.setattr(solver, "_warm_start", lambda b, op, rhs, w, a: (None, np.ones(b.C)))
     cold = b.tangent()
-    assert np.abs(warm - cold).max() <= 2e-6 * np.abs(cold).max(), (warm, cold)
+    # float32: the solves stop at 1000 eps (solver.TANGENT_RTOL_EPS), C to ~1e-3
+    assert np.abs(warm - cold).max() <= tol(2e-6, 1e-3) * np.abs(cold).max(), (warm, cold)
 
 
 def test_a_checkpoint_carries_the_predictor(ti_runtime):
