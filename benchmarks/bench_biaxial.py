@@ -28,6 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import run_report  # noqa: E402  (the table of a run folder)
+
 
 def _cpu() -> str:
     try:
@@ -116,25 +119,14 @@ def main(argv=None):
     fe2.CellMaterial._trial = orig
 
     conv = list(csv.DictReader((out / "convergence.csv").open()))
-    log = list(csv.DictReader((out / "trials.csv").open()))
     run = json.loads((out / "run.json").read_text())
     print(f"# bench_biaxial: {scene_file.name}, {run['n_gp']} Gauss points, "
           f"{run['n_disks']} disks; {args.steps} load steps; {summary.status}; "
           f"off: {', '.join(args.off) or 'none'}; loose cell solves "
           f"{run.get('loose_cell_solves')}")
     print(f"# {_cpu()}, {platform.python_version()}, taichi_gem from {here}")
-    print("| step | wall s | cell s | trials | macro Newton | max cell iterations |")
-    print("|---|---|---|---|---|---|")
-    per_step = []
-    for row in conv:
-        k = int(row["step"])
-        tr = [t for t in log if int(t["load_step"]) == k]
-        mx = max((int(t["max_cell_iterations"]) for t in tr), default=0)
-        per_step.append(dict(step=k, wall_s=float(row["wall_s"]), cell_s=float(row["cell_s"]),
-                             trials=len(tr), newton=int(row["newton_iterations"]),
-                             max_cell_iterations=mx))
-        print(f"| {k} | {float(row['wall_s']):.2f} | {float(row['cell_s']):.2f} | {len(tr)} | "
-              f"{row['newton_iterations']} | {mx} |")
+    run_report.main([str(out)])  # the per-step table and the per-trial distributions
+    per_step = [dict(step=int(r["step"]), wall_s=float(r["wall_s"])) for r in conv]
     it = np.concatenate([t[0] for t in trials]) if trials else np.zeros(0)
     mv = 2 * np.concatenate([t[1] for t in trials]) if trials else np.zeros(0)
     # per trial, the slowest cell sets the batch's wall time
@@ -149,7 +141,7 @@ def main(argv=None):
     steps_s = sum(s["wall_s"] for s in per_step if s["step"] > 0)
     print(f"\nwall {wall:.1f} s end to end (steps 1-{args.steps}: {steps_s:.1f} s; step 0 "
           f"{per_step[0]['wall_s']:.1f} s); {len(trials)} trials")
-    print("| per cell and trial | median | 95th pct | max |")
+    print("| per cell and trial (pooled) | median | 95th pct | max |")
     print("|---|---|---|---|")
     for k, (a, b, c) in stats.items():
         print(f"| {k.replace('_', ' ')} | {a:.0f} | {b:.0f} | {c:.0f} |")
