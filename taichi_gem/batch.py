@@ -156,7 +156,6 @@ class CellBatch:
         # the predictor of the next solve (solver.predictor_of)
         self.sens_np: np.ndarray | None = None
         self.sens_ok = np.zeros(self.C, dtype=bool)
-        self.predicted_np = np.zeros(self.C, dtype=bool)  # last solve started predicted
         from taichi_gem import solver
 
         all_cells = np.ones(self.C, dtype=bool)

@@ -71,6 +71,7 @@ class StepReport:
     relaxation_steps: np.ndarray | None = None  # pseudo-dynamic (FIRE) steps per cell
     restarts: np.ndarray | None = None  # equilibrium restarts per cell (solve_step)
     substeps: np.ndarray | None = None  # sub-steps per cell (solve_step; 1: whole step)
+    predicted: np.ndarray | None = None  # bool: started from the linearised predictor
 
     @property
     def all_converged(self) -> bool:
@@ -360,8 +361,9 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
     x = b.work["x"]
     update_contacts(b, act)
     ratio, bad = _ratios(b, act)
+    predicted = np.zeros(C, dtype=bool)
     if predictor is not None:
-        _apply_predictor(b, act, predictor, ratio, bad)
+        predicted = _apply_predictor(b, act, predictor, ratio, bad)
     for it in range(st.max_newton + 1):
         done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + b.force_noise)
         resid[act] = ratio[act]
@@ -465,7 +467,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
     b.err_np |= b.host(b.err) & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
     compute_stress(b, mask)
     return StepReport(conv, iters, kry, resid, b.err_np.copy(),
-                      b.rebuilds - rebuilds0, fire)
+                      b.rebuilds - rebuilds0, fire, predicted=predicted)
 
 
 def _undo(b, cells, ratio, bad) -> None:
@@ -479,14 +481,15 @@ def _undo(b, cells, ratio, bad) -> None:
     ratio[cells], bad[cells] = r[cells], bd[cells]
 
 
-def _apply_predictor(b, act, predictor, ratio, bad) -> None:
+def _apply_predictor(b, act, predictor, ratio, bad) -> np.ndarray:
     """Start the cells of ``predictor`` = (cells (C,) bool, (n, 3) increments) at du +
     increment, where that lowers their residual 2-norm (else they keep du); ``ratio``
-    and ``bad`` ((C,), of the plain start) are updated in place."""
+    and ``bad`` ((C,), of the plain start) are updated in place. Returns the (C,) bool
+    of the cells that start predicted."""
     cells, inc = predictor
     use = act & cells & ~bad
     if not use.any():
-        return
+        return use
     merit = b.merit_np.copy()
     b.copy(b.du, b.du_prev)
     du = b.host(b.du)
@@ -504,7 +507,7 @@ def _apply_predictor(b, act, predictor, ratio, bad) -> None:
     if worse.any():
         _undo(b, worse, r1, b1)
     ratio[use], bad[use] = r1[use], b1[use]
-    b.predicted_np = use & ~worse
+    return use & ~worse
 
 
 def _holding_bonds(b) -> np.ndarray:
@@ -610,7 +613,8 @@ def substep_strains(dE, k: int) -> list[np.ndarray]:
 def _empty_report(C: int) -> StepReport:
     z = np.zeros(C, dtype=np.int64)
     return StepReport(np.zeros(C, dtype=bool), z.copy(), z.copy(), np.full(C, np.nan),
-                      z.copy(), 0, z.copy(), z.copy(), np.ones(C, dtype=np.int64))
+                      z.copy(), 0, z.copy(), z.copy(), np.ones(C, dtype=np.int64),
+                      np.zeros(C, dtype=bool))
 
 
 _COUNTS = ("iterations", "krylov_iterations", "relaxation_steps", "restarts")
@@ -622,6 +626,8 @@ def _merge(rep: StepReport, part: StepReport, cells) -> None:
         getattr(rep, k)[cells] = getattr(part, k)[cells]
     for k in _COUNTS:
         getattr(rep, k)[cells] += getattr(part, k)[cells]
+    if part.predicted is not None:
+        rep.predicted[cells] |= part.predicted[cells]
     rep.rebuilds += part.rebuilds
 
 

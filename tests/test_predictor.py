@@ -42,7 +42,7 @@ def test_the_predicted_start_saves_newton_iterations_and_reaches_the_same_state(
     b = loaded()
     state = b.state_dict()
     rep = b.solve(0.2 * STEP)
-    assert rep.all_converged and b.predicted_np[0]
+    assert rep.all_converged and rep.predicted[0]
     with_pred, s_pred = int(rep.iterations[0]), b.stress_voigt()
     b.revert()
     b.load_state(state)
@@ -136,7 +136,8 @@ def test_a_bonded_cell_starts_from_its_plain_start(ti_runtime):
     b.tangent()
     b.commit()
     assert b.sens_ok.all()
-    assert b.solve(1e-4 * STEP).all_converged and not b.predicted_np.any()
+    rep = b.solve(1e-4 * STEP)
+    assert rep.all_converged and not rep.predicted.any()
 
 
 def test_a_predicted_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
@@ -160,7 +161,7 @@ def test_a_predicted_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
             b.tangent()
             b.commit()
         rep = b.solve(steps)
-        assert rep.all_converged and b.predicted_np[c]
+        assert rep.all_converged and rep.predicted[c]
         out.append((rep.iterations[c], b.stress_voigt()[c], b.tangent()[c]))
     (i1, s1, t1), (i3, s3, t3) = out
     assert i1 == i3 and np.array_equal(s1, s3) and np.array_equal(t1, t3), (out,)
