@@ -52,9 +52,9 @@ def _cold_tangent(b, op, rhs, warm, a):
 
 # lever -> (module, attribute, value when off)
 LEVERS = {
-    "predictor": ("taichi_gem.solver", "predictor_of", _no_predictor),
-    "warm_tangent": ("taichi_gem.solver", "_warm_start", _cold_tangent),
-    "cycle": ("taichi_gem.solver", "CYCLE_ESCAPES", 10**9),
+    "predictor": ("taichi_gem.cell.solver", "predictor_of", _no_predictor),
+    "warm_tangent": ("taichi_gem.cell.solver", "_warm_start", _cold_tangent),
+    "cycle": ("taichi_gem.cell.solver", "CYCLE_ESCAPES", 10**9),
 }
 
 
@@ -75,11 +75,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import taichi_gem
-    from taichi_gem import fe2
+    from taichi_gem.coupling import fe2
 
     taichi_gem.init(arch="cpu", precision="float64")
-    from taichi_gem.cmd_run import run_scene
-    from taichi_gem.scene import parse_scene
+    from taichi_gem.cli.run import run_scene
+    from taichi_gem.io.scene import parse_scene
 
     here = Path(taichi_gem.__file__).resolve().parent
     scene_file = Path(args.scene) if args.scene else here / "data" / "scenes" / "biaxial.toml"

@@ -19,8 +19,8 @@ def baseline_increment(cells, dE):
     """Equilibrate each one-cell batch in a Python loop: Newton with spsolve of K_T."""
     import scipy.sparse.linalg as spla
 
-    from taichi_gem import solver
-    from taichi_gem.assemble import cell_kt
+    from taichi_gem.cell import solver
+    from taichi_gem.cell.assemble import cell_kt
 
     newton = 0
     one = np.ones(1, bool)
@@ -58,10 +58,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import taichi_gem
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.generate import default_packing_path
-    from taichi_gem.packing import read_packing
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.generate import default_packing_path
+    from taichi_gem.packing.disks import read_packing
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     rt = taichi_gem.init(arch=args.arch, fast_math=args.fast_math)
     p = read_packing(default_packing_path())

@@ -7,7 +7,7 @@ piecewise constant (3 m^2 coarse unknowns, the coarse matrix P^T K P, its global
 translation pinned). This script takes the exact Jacobians K_T and right-hand sides the
 solver actually meets (the Newton directions of a 1e-4 compressive increment, at
 ``pcg_rtol`` 0.3, and the three tangent solves after it, at 1e-8), assembled with
-:func:`taichi_gem.assemble.cell_kt`, and counts right-preconditioned BiCGSTAB iterations
+:func:`taichi_gem.cell.assemble.cell_kt`, and counts right-preconditioned BiCGSTAB iterations
 (the solver's own algorithm, in NumPy) for:
 
 * ``jacobi``: block Jacobi alone (what the solver does);
@@ -88,12 +88,12 @@ def main():
     import taichi_gem
 
     taichi_gem.init(arch="cpu", precision="float64")
-    from taichi_gem import generate
-    from taichi_gem import solver as so
-    from taichi_gem.assemble import cell_kt
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.packing import read_packing
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.packing import generate
+    from taichi_gem.cell import solver as so
+    from taichi_gem.cell.assemble import cell_kt
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.disks import read_packing
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     path = generate.default_packing_path() if args.packing == "200" else generate.reference_packing_path()
     pk = read_packing(path)

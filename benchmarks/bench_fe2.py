@@ -32,7 +32,7 @@ def best(fn, repeat):
 def macro_table(sizes, repeat):
     import scipy.sparse.linalg as spla
 
-    from macro import (Dirichlet, LinearElastic, Loads, assemble_internal_force,
+    from taichi_gem.macro import (Dirichlet, LinearElastic, Loads, assemble_internal_force,
                        assemble_stiffness, initial_state, lame_parameters, quadrature,
                        rectangle, solve_step)
 
@@ -68,13 +68,13 @@ def macro_table(sizes, repeat):
 def coupled_table(shapes, kind, strain):
     import sys
 
-    from macro import Dirichlet, Loads, Pressure, rectangle
-    from taichi_gem.fe2 import advance, equilibrate_initial, make_cells
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.macro import Dirichlet, Loads, Pressure, rectangle
+    from taichi_gem.coupling.fe2 import advance, equilibrate_initial, make_cells
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     if kind == "default":
-        from taichi_gem.generate import default_packing_path
-        from taichi_gem.packing import read_packing
+        from taichi_gem.packing.generate import default_packing_path
+        from taichi_gem.packing.disks import read_packing
 
         packing = read_packing(default_packing_path())
     else:

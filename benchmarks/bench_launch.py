@@ -1,4 +1,4 @@
-"""Cached kernel launches against Taichi's own launch path (taichi_gem/launch.py).
+"""Cached kernel launches against Taichi's own launch path (taichi_gem/runtime/launch.py).
 
 Both modes (backend.FAST_LAUNCH True / False) side by side in one process, alternating,
 each on its own batch of the same cells, best of --repeat; every row's stresses (and
@@ -22,8 +22,8 @@ import numpy as np
 
 
 def _batch(pk, n, settings):
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.params import ContactParams
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams
 
     b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0), settings)
     assert b.solve(np.zeros((2, 2))).all_converged
@@ -39,7 +39,7 @@ def _timed(fn):
 
 def _case(pk, n, dE, settings, repeat, tangent):
     """Best wall times per mode of solve (and tangent), and whether the bits agree."""
-    from taichi_gem import backend
+    from taichi_gem.runtime import backend
 
     batches = {}
     for fast in (True, False):
@@ -74,9 +74,9 @@ def main():
     args = ap.parse_args()
 
     import taichi_gem
-    from taichi_gem import generate
-    from taichi_gem.packing import read_packing
-    from taichi_gem.params import SolverSettings
+    from taichi_gem.packing import generate
+    from taichi_gem.packing.disks import read_packing
+    from taichi_gem.cell.params import SolverSettings
 
     taichi_gem.init(arch="cpu", precision="float64")
     pk = read_packing(generate.default_packing_path())

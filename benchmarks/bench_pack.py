@@ -5,7 +5,7 @@ Usage::
     python benchmarks/bench_pack.py [--arch cpu] [--precision float64] [--sizes 200,1600,6400]
                                     [--batch 64] [--batch-n 200] [--mode cells|flat]
 
-Every run uses the defaults of ``taichi_gem.generate`` (p = 0.2 MPa, kn = 50 N/mm,
+Every run uses the defaults of ``taichi_gem.packing.generate`` (p = 0.2 MPa, kn = 50 N/mm,
 tolerances 1e-4 on stress and force balance, 1e-2 on |Sigma12|/p, 2e-2 on the aspect),
 so the iteration counts include the re-jamming attempts. Kernel compilation is done by a
 warm-up run first and is not timed. "us/disk/it" is wall time divided by the sum over
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     import os
 
     import taichi_gem
-    from taichi_gem import generate as gen
+    from taichi_gem.packing import generate as gen
 
     rt = taichi_gem.init(arch=args.arch, precision=args.precision)
     gen.generate(16, seed=1, tol_shear=1.0, tol_aspect=1.0, mode=args.mode)  # compile

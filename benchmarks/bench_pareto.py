@@ -39,8 +39,8 @@ CELLS = Path(__file__).resolve().parent / "out" / "pareto_cells"
 
 def _cell(lam):
     """The shipped 200-disk cell (lam None), or the Series A sub-cell of A100 at lam."""
-    from taichi_gem import generate
-    from taichi_gem.packing import read_packing, write_packing
+    from taichi_gem.packing import generate
+    from taichi_gem.packing.disks import read_packing, write_packing
 
     if lam is None:
         return read_packing(generate.default_packing_path())
@@ -59,8 +59,8 @@ def _cell(lam):
 def _run(steps, settings_kw, precision="float64", lam=None):
     """(wall s, (11, 3) stresses at |xi| = 0, 0.1 %, ..., 1 %, failed?)"""
     import taichi_gem
-    from taichi_gem.params import ContactParams, SolverSettings
-    from taichi_gem.rve import RveError, run_rve
+    from taichi_gem.cell.params import ContactParams, SolverSettings
+    from taichi_gem.cell.rve import RveError, run_rve
 
     taichi_gem.init("cpu", precision)
     pk = _cell(lam)

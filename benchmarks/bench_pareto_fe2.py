@@ -31,17 +31,17 @@ COARSEST = 6  # every run's step count is a multiple of this
 
 
 def _packing() -> str:
-    from taichi_gem.cmd_example import _packing_for
+    from taichi_gem.cli.example import _packing_for
 
     return _packing_for(PRESSURE, OUT / "pareto_fe2_packings", lambda m: None, 64)
 
 
 def _child(spec):
     import taichi_gem
-    from taichi_gem.cmd_example import biaxial_scene
-    from taichi_gem.cmd_run import run_scene
-    from taichi_gem.figures import _read_csv, specimen_curves
-    from taichi_gem.scene import parse_scene
+    from taichi_gem.cli.example import biaxial_scene
+    from taichi_gem.cli.run import run_scene
+    from taichi_gem.pictures.figures import _read_csv, specimen_curves
+    from taichi_gem.io.scene import parse_scene
 
     taichi_gem.init("cpu", spec["precision"])
     data = biaxial_scene(PRESSURE, _packing(), False, size=(1, 2, spec["steps"]))

@@ -27,8 +27,8 @@ import numpy as np
 
 
 def _one(pk, n, repeat):
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
                   SolverSettings(tol_eq=1e-8))
@@ -48,10 +48,10 @@ def _one(pk, n, repeat):
 
 def _forms(pk, n, repeat, fire_steps):
     """Best increment, tangent and relaxation times of both loop forms, alternating."""
-    from taichi_gem import backend
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.params import ContactParams, SolverSettings
-    from taichi_gem.relax import relax
+    from taichi_gem.runtime import backend
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams, SolverSettings
+    from taichi_gem.cell.relax import relax
 
     batches = {}
     for form in ("disks", "cells"):  # one each: a solve's list rebuilds outlive its revert
@@ -101,8 +101,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import taichi_gem
-    from taichi_gem import generate
-    from taichi_gem.packing import read_packing
+    from taichi_gem.packing import generate
+    from taichi_gem.packing.disks import read_packing
 
     taichi_gem.init(arch=args.arch, precision="float64")
     pk200 = read_packing(generate.default_packing_path())

@@ -22,8 +22,8 @@ import numpy as np
 
 
 def _increment(pk, n, serial):
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
                   SolverSettings(tol_eq=1e-8))
@@ -44,9 +44,9 @@ def _increment(pk, n, serial):
 
 
 def _path(n_steps, serial):
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.packing import hexagonal_packing
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.disks import hexagonal_packing
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     dE = 1e-7 * np.array([[1.0, 0.5], [0.5, -0.5]])
 
@@ -85,9 +85,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import taichi_gem
-    from taichi_gem import generate
-    from taichi_gem.backend import SERIAL_BELOW_DISKS
-    from taichi_gem.packing import read_packing
+    from taichi_gem.packing import generate
+    from taichi_gem.runtime.backend import SERIAL_BELOW_DISKS
+    from taichi_gem.packing.disks import read_packing
 
     taichi_gem.init(arch="cpu", precision="float64")
     pk = read_packing(generate.default_packing_path())

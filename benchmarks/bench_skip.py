@@ -46,10 +46,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import taichi_gem
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.generate import default_packing_path
-    from taichi_gem.packing import hexagonal_packing, read_packing
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.generate import default_packing_path
+    from taichi_gem.packing.disks import hexagonal_packing, read_packing
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     taichi_gem.init(arch=args.arch, precision="float64")
     pk = read_packing(default_packing_path())

@@ -28,10 +28,10 @@ import numpy as np
 def child(arch, cells):
     """Run in the child process: time and record one backend; prints one JSON line."""
     import taichi_gem
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.generate import default_packing_path
-    from taichi_gem.packing import hexagonal_packing, read_packing
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.generate import default_packing_path
+    from taichi_gem.packing.disks import hexagonal_packing, read_packing
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     rt = taichi_gem.init(arch=arch, precision="float64")
     pk = read_packing(default_packing_path())

@@ -2,8 +2,8 @@
 
 Series A (aspect 1) and Series B (aspect 2) sub-cells are cut from the reference cell
 A100 (1600 disks, 0.2 MPa, kn = 50 N/mm) and re-equilibrated at 0.2 MPa with
-:func:`taichi_gem.generate.subcell_batch`. Every cell, A100 included, is loaded twice in
-ONE :class:`taichi_gem.batch.CellBatch`: once under E_V = xi diag(1, 0) and once under
+:func:`taichi_gem.packing.generate.subcell_batch`. Every cell, A100 included, is loaded twice in
+ONE :class:`taichi_gem.cell.batch.CellBatch`: once under E_V = xi diag(1, 0) and once under
 E_H = xi diag(0, 1), compressive (xi < 0 in the tension-positive convention of the code;
 the paper's xi is quoted as a positive magnitude). The indicators are (43)-(46):
 
@@ -173,9 +173,9 @@ def run(reduced: bool = False, arch: str = "cpu", log=print, progress=None) -> d
     started again with the same file resumes at the last |xi| target it reached.
     """
     _ensure_init(arch)
-    from taichi_gem import generate, packing
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.packing import disks as packing, generate
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     lams_a = LAMBDAS_REDUCED if reduced else LAMBDAS_A
     lams_b = LAMBDAS_REDUCED if reduced else LAMBDAS_B

@@ -4,7 +4,7 @@
 :func:`taichi_gem.init` once, at the edge of the program (a command, a test session).
 """
 
-from taichi_gem.backend import init, runtime_info
+from taichi_gem.runtime.backend import init, runtime_info
 
 __all__ = ["init", "runtime_info"]
 __version__ = "0.1.0"

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from taichi_gem.packing import Packing, hexagonal_packing
+from taichi_gem.packing.disks import Packing, hexagonal_packing
 
 
 def jammed_hex(nx=6, ny=6, seed=0, spread=0.005, swell=0.01, jitter=5e-4):

@@ -2,7 +2,7 @@
 
 import taichi as ti
 
-from taichi_gem.launch import kernel
+from taichi_gem.runtime.launch import kernel
 
 
 @kernel

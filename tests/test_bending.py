@@ -10,7 +10,7 @@ from test_figures import assert_pictures
 
 @pytest.fixture(scope="module")
 def bending(ti_runtime, tmp_path_factory):
-    from taichi_gem.cmd_example import run_bending
+    from taichi_gem.cli.example import run_bending
 
     out = run_bending(tmp_path_factory.mktemp("bending"), progress=False, log=lambda *a: None)
     rows = np.genfromtxt(out / "figures" / "load_curve.csv", delimiter=",", names=True)
@@ -53,7 +53,7 @@ def test_linear_then_jagged_loading_and_unloading_to_zero_load(bending):
 
 
 def test_bonds_break_and_more_at_the_stretched_point_b(bending):
-    from taichi_gem.probes import read_snapshot
+    from taichi_gem.io.probes import read_snapshot
 
     out, rows = bending
     last = int(rows["step"][-1])

@@ -8,9 +8,9 @@ import pytest
 
 from cells import brute_force_contacts, jammed_hex
 from conftest import tol
-from taichi_gem.assemble import cell_ks, direct_increment
-from taichi_gem.packing import Packing, hexagonal_packing
-from taichi_gem.params import ContactParams, SolverSettings
+from taichi_gem.cell.assemble import cell_ks, direct_increment
+from taichi_gem.packing.disks import Packing, hexagonal_packing
+from taichi_gem.cell.params import ContactParams, SolverSettings
 
 U11 = np.array([[1.0, 0.0], [0.0, 0.0]])
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
@@ -20,7 +20,7 @@ TIGHT = SolverSettings(tol_eq=1e-11, tangent_rtol=1e-12)
 
 
 def batch_of(packings, params=ContactParams(), settings=TIGHT, **kw):
-    from taichi_gem.batch import CellBatch
+    from taichi_gem.cell.batch import CellBatch
 
     return CellBatch(packings, params, settings, **kw)
 
@@ -64,8 +64,8 @@ def test_bonded_hexagonal_tangent_is_the_closed_form(ti_runtime, nx, ny, kn, kt)
 
 # ------------------------------------------------------------------ oracles
 def test_pcg_increment_equals_direct_solve(ti_runtime):
-    from taichi_gem import solver
-    from taichi_gem.krylov import StiffnessOperator, pcg
+    from taichi_gem.cell import solver
+    from taichi_gem.cell.krylov import StiffnessOperator, pcg
 
     b = batch_of([jammed_hex(6, 6, seed=3)])
     solver.set_step(b, 1e-4 * U11 + 2e-4 * U12, np.ones(1, bool))
@@ -93,9 +93,10 @@ def test_the_two_bicgstab_forms_give_the_same_bits(ti_runtime, monkeypatch):
     for a masked batch of different cells, also when the iterations run out (maxit 3; the
     shipped cell's affine trial also stagnates over 500), and the same stress, counts and
     tangent after a sheared step."""
-    from taichi_gem import backend, krylov, solver
-    from taichi_gem.generate import default_packing_path
-    from taichi_gem.packing import read_packing
+    from taichi_gem.cell import krylov, solver
+    from taichi_gem.runtime import backend
+    from taichi_gem.packing.generate import default_packing_path
+    from taichi_gem.packing.disks import read_packing
 
     cells = [read_packing(default_packing_path()), jammed_hex(6, 6, seed=3),
              jammed_hex(8, 6, seed=8)]
@@ -156,9 +157,9 @@ def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
     Krylov solves (to 1e-9 of its size), no ERR_KRYLOV, and the cells are marked."""
     from dataclasses import replace
 
-    from taichi_gem.generate import default_packing_path
-    from taichi_gem.kernels_neighbors import ERR_KRYLOV
-    from taichi_gem.packing import read_packing
+    from taichi_gem.packing.generate import default_packing_path
+    from taichi_gem.cell.kernels.neighbors import ERR_KRYLOV
+    from taichi_gem.packing.disks import read_packing
 
     Cs = []
     for starve in (False, True):
@@ -252,7 +253,7 @@ def test_the_batchs_transfers_equal_taichis(ti_runtime, monkeypatch, serial):
     serial batch and for the per-cell arrays of any batch) move exactly what from_numpy /
     to_numpy / fill / copy_from do, for scalar, integer, vector and matrix arrays, in a
     serial and in a parallel batch; a shape they do not cover falls back."""
-    from taichi_gem import backend
+    from taichi_gem.runtime import backend
 
     monkeypatch.setattr(backend, "SERIAL_BELOW_DISKS", 50000 if serial else 0)
     b = batch_of([jammed_hex(4, 4, seed=1), jammed_hex(4, 4, seed=2)])
@@ -407,7 +408,7 @@ def test_one_huge_step_ends_converged_or_reports(ti_runtime):
     assert np.all(np.isfinite(b.stress())), "NaN stress"
     if not rep.all_converged:
         # reported as failed, with the reason, and not a cell that tol_stall accepts
-        from taichi_gem.kernels_neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+        from taichi_gem.cell.kernels.neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
 
         err = int(rep.error[0])
         assert err & ERR_NOT_CONVERGED, rep
@@ -431,8 +432,8 @@ def test_bad_inputs_are_refused(ti_runtime):
 
 
 def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runtime):
-    from taichi_gem import solver
-    from taichi_gem.krylov import StiffnessOperator
+    from taichi_gem.cell import solver
+    from taichi_gem.cell.krylov import StiffnessOperator
 
     b = equilibrated([jammed_hex(6, 6, seed=11)], ContactParams(phi_deg=5.0))
     for _ in range(2):
@@ -506,7 +507,7 @@ def test_float32_run_tracks_float64(tmp_path):
     import subprocess
     import sys
 
-    from taichi_gem.packing import write_packing
+    from taichi_gem.packing.disks import write_packing
 
     pk = tmp_path / "hex.csv"
     write_packing(pk, hexagonal_packing(4, 4, 0.5))
@@ -523,7 +524,7 @@ def test_float32_run_tracks_float64(tmp_path):
 
 def test_step_cap_limits_each_disk(ti_runtime):
     """add_clamped caps translation and r*rotation at frac * r, leaves small steps alone."""
-    from taichi_gem import kernels_krylov as kk
+    from taichi_gem.cell.kernels import krylov as kk
 
     b = batch_of([jammed_hex(4, 4, seed=19)])
     n = b.n
@@ -552,7 +553,7 @@ def _shaken(b, cell, amplitude, seed):
 
 
 def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime, monkeypatch):
-    """The pseudo-dynamic fallback (taichi_gem/relax.py): every disk of the converged
+    """The pseudo-dynamic fallback (taichi_gem/cell/relax.py): every disk of the converged
     200-disk cell shaken by up to 0.2 % of its radius (below its contact overlaps; residual
     2.3x the mean contact force; FIRE settles 7 of 8 such shakes within 3000 steps, 5 of 8
     at 0.3 %, 2 of 8 at 0.5 %: docs/cell_solver.md);
@@ -560,10 +561,11 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime, monkey
     iteration then reaches tol_eq; the result is the same bitwise alone and in a batch
     with a different cell, and with the FIRE steps run by the host loop or in chunks of
     one launch per cell (backend.CELL_LOOPS)."""
-    from taichi_gem import backend, solver
-    from taichi_gem.packing import read_packing
-    from taichi_gem.relax import relax
-    from taichi_gem.generate import default_packing_path
+    from taichi_gem.cell import solver
+    from taichi_gem.runtime import backend
+    from taichi_gem.packing.disks import read_packing
+    from taichi_gem.cell.relax import relax
+    from taichi_gem.packing.generate import default_packing_path
 
     pk = read_packing(default_packing_path())
     out = []
@@ -593,7 +595,7 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime, monkey
 def test_stalled_cell_within_tol_stall_is_accepted_and_flagged(ti_runtime):
     """A cell out of iterations is converged-with-a-flag (ERR_LOOSE) when its residual
     ratio is within tol_stall, failed otherwise; the flag is cleared by the next solve."""
-    from taichi_gem.kernels_neighbors import ERR_LOOSE, ERR_NOT_CONVERGED
+    from taichi_gem.cell.kernels.neighbors import ERR_LOOSE, ERR_NOT_CONVERGED
 
     pk = jammed_hex(4, 4, seed=3)
     for tol_stall, ok in ((1.0, True), (1e-8, False)):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from taichi_gem.contact_law import (BONDED, BREAK_SHEAR, BREAK_TENSION, NO_BREAK, OPEN, SLIP,
+from taichi_gem.cell.contact_law import (BONDED, BREAK_SHEAR, BREAK_TENSION, NO_BREAK, OPEN, SLIP,
                                     STICK, contact_law, contact_law_np)
 
 KN, KT = 50.0, 35.0

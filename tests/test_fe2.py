@@ -1,4 +1,4 @@
-"""The FE2 coupling (taichi_gem.fe2): closed form, single-cell oracle, Newton rate,
+"""The FE2 coupling (taichi_gem.coupling.fe2): closed form, single-cell oracle, Newton rate,
 bisection, initial stress and bitwise restart (DESIGN.md sections 1, 5; paper 3.3)."""
 
 import dataclasses
@@ -9,7 +9,7 @@ import pytest
 
 from cells import jammed_hex
 from conftest import tol
-from macro import (
+from taichi_gem.macro import (
     Dirichlet,
     LinearElastic,
     Loads,
@@ -18,15 +18,15 @@ from macro import (
     rectangle,
     solve_path,
 )
-from taichi_gem.packing import hexagonal_packing
-from taichi_gem.params import ContactParams, SolverSettings
+from taichi_gem.packing.disks import hexagonal_packing
+from taichi_gem.cell.params import ContactParams, SolverSettings
 
 FRICTION = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
 
 
 def cells(packing, n_gp, params=FRICTION,
           settings=SolverSettings(tol_eq=1e-10, tangent_rtol=1e-10), **kw):
-    from taichi_gem.fe2 import make_cells
+    from taichi_gem.coupling.fe2 import make_cells
 
     return make_cells(packing, n_gp, params, settings, **kw)
 
@@ -41,7 +41,7 @@ def test_bonded_hexagonal_fe2_equals_linear_fem(ti_runtime):
     mu = sqrt3/4 (kn + kt): a clamped 2x1 block under an end traction (non-uniform strain)
     must match LinearElastic node by node, up to the cells' geometric nonlinearity, which
     is O(strain): removing it by Richardson extrapolation leaves the solver tolerance."""
-    from taichi_gem.fe2 import run_path
+    from taichi_gem.coupling.fe2 import run_path
 
     kn, kt = 50.0, 35.0
     lam, mu = math.sqrt(3) / 4 * (kn - kt), math.sqrt(3) / 4 * (kn + kt)
@@ -77,8 +77,8 @@ def test_homogeneous_patch_gives_run_rve_at_every_gauss_point(ti_runtime):
     """A distorted 2x2 patch under the linear displacement u = E x on its boundary, the
     same disordered jammed cell at all 16 Gauss points: every Gauss point must follow the
     stress path of one run_rve along the same strain path."""
-    from taichi_gem.fe2 import run_path
-    from taichi_gem.rve import run_rve
+    from taichi_gem.coupling.fe2 import run_path
+    from taichi_gem.cell.rve import run_rve
 
     base = rectangle(2.0, 2.0, 2, 2)
     nodes = np.array(base.nodes)
@@ -141,7 +141,7 @@ def test_newton_with_the_consistent_tangent_converges_quadratically(ti_runtime):
     """Step 1 (1.5 % compression and shear, every contact sticks): quadratic, e_k+1 < 0.1 e_k^2.
     Step 2 (contacts slide): still 3 iterations, while the same step with the initial
     tangent (initial-stiffness method) converges only linearly."""
-    from taichi_gem.fe2 import advance, equilibrate_initial
+    from taichi_gem.coupling.fe2 import advance, equilibrate_initial
 
     mesh = rectangle(1.0, 2.0, 1, 2)
     mat = cells(jammed_hex(4, 4, seed=3), mesh.n_gp)
@@ -184,7 +184,7 @@ def test_bisection_recovers_an_oversized_step_and_has_a_floor(ti_runtime):
     and recovers; the failure names the Gauss points. A step that cannot
     be cut (floor = the step) stops with a one-line error and leaves the committed state
     untouched."""
-    from taichi_gem.fe2 import CoupledError, advance, equilibrate_initial
+    from taichi_gem.coupling.fe2 import CoupledError, advance, equilibrate_initial
 
     mesh = rectangle(1.0, 2.0, 1, 2)
     mat = cells(jammed_hex(4, 4, seed=3), mesh.n_gp,
@@ -217,7 +217,7 @@ def test_prestressed_cells_start_in_equilibrium(ti_runtime):
     """Jammed cells give Sigma0 ~ -1.06 I at E = 0; with the matching boundary tractions
     the specimen is in equilibrium at step 0 (u = 0, Sigma = Sigma0, no reactions); with
     the confining pressure the reactions carry Sigma0; without it the run refuses."""
-    from taichi_gem.fe2 import StressTraction, equilibrate_initial
+    from taichi_gem.coupling.fe2 import StressTraction, equilibrate_initial
 
     mesh = rectangle(1.0, 2.0, 1, 2)
     mat = cells(jammed_hex(4, 4, seed=3), mesh.n_gp)
@@ -252,8 +252,8 @@ def test_checkpoint_and_resume_equal_the_uninterrupted_run(ti_runtime, tmp_path)
     """Checkpoint to disk after step 2 of a run with unloading, rebuild everything from
     scratch, load, continue: displacements, stresses, tangents and every disk are bitwise
     those of the uninterrupted run."""
-    from taichi_gem.checkpoint import load_checkpoint, save_checkpoint
-    from taichi_gem.fe2 import run_path
+    from taichi_gem.io.checkpoint import load_checkpoint, save_checkpoint
+    from taichi_gem.coupling.fe2 import run_path
 
     mesh = rectangle(1.0, 2.0, 1, 2)
     factors = [0.0, 1.0, 2.0, 0.5, 0.0]
@@ -291,7 +291,7 @@ def test_macro_floors_follow_the_cells_precision():
     values win; a material without cells gets none."""
     from types import SimpleNamespace
 
-    from taichi_gem.fe2 import displacement_floor, force_floor, with_force_floor
+    from taichi_gem.coupling.fe2 import displacement_floor, force_floor, with_force_floor
 
     mesh = rectangle(50.0, 100.0, 1, 2)
     L = 100.0
@@ -313,7 +313,7 @@ def test_a_failed_cell_tangent_falls_back_to_its_committed_one(ti_runtime):
     """A cell whose condensation solve fails (here: made to return NaN) gets its
     committed tangent for that trial, the other cells their fresh one; the stress is
     untouched; before any commit there is nothing to fall back on and the trial fails."""
-    from macro import MaterialFailure
+    from taichi_gem.macro import MaterialFailure
 
     mat = cells(jammed_hex(4, 4, seed=3), 2)
     E = np.array([[-1e-4, -2e-4, 5e-5], [-2e-4, -1e-4, 0.0]])
@@ -348,8 +348,8 @@ def test_a_failure_message_names_the_failed_cells_not_the_abandoned_ones():
     apart: the message names the cells that failed on their own."""
     from types import SimpleNamespace
 
-    from taichi_gem.fe2 import CellMaterial
-    from taichi_gem.kernels_neighbors import ERR_ABANDONED, ERR_NOT_CONVERGED, ERR_STALLED
+    from taichi_gem.coupling.fe2 import CellMaterial
+    from taichi_gem.cell.kernels.neighbors import ERR_ABANDONED, ERR_NOT_CONVERGED, ERR_STALLED
 
     rep = SimpleNamespace(converged=np.array([True, False, False, False]),
                           residual=np.array([1e-9, 2e-9, 0.5, 3e-9]),

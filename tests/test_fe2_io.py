@@ -1,5 +1,5 @@
-"""Scenes, output, checkpoints and the ``taichi-gem run`` command (taichi_gem.scene,
-taichi_gem.output, taichi_gem.checkpoint, taichi_gem.cmd_run)."""
+"""Scenes, output, checkpoints and the ``taichi-gem run`` command (taichi_gem.io.scene,
+taichi_gem.io.output, taichi_gem.io.checkpoint, taichi_gem.cli.run)."""
 
 import json
 import subprocess
@@ -10,8 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from taichi_gem.cli import main
-from taichi_gem.scene import load_scene, parse_scene
+from taichi_gem.cli.main import main
+from taichi_gem.io.scene import load_scene, parse_scene
 
 TINY = """
 [run]
@@ -154,7 +154,7 @@ def test_scene_without_supports_or_mesh_is_refused():
 
 
 def test_io_modules_do_not_load_taichi():
-    code = ("import sys, taichi_gem.scene, taichi_gem.output, taichi_gem.checkpoint; "
+    code = ("import sys, taichi_gem.io.scene, taichi_gem.io.output, taichi_gem.io.checkpoint; "
             "bad = [m for m in ('taichi', 'pyvista', 'meshio') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -165,8 +165,8 @@ def test_io_modules_do_not_load_taichi():
 def test_nodal_projection_is_exact_for_bilinear_fields_and_fields_are_right():
     import dataclasses
 
-    from macro import quadrature, rectangle
-    from taichi_gem.output import gauss_fields, project_to_nodes
+    from taichi_gem.macro import quadrature, rectangle
+    from taichi_gem.io.output import gauss_fields, project_to_nodes
 
     m = rectangle(3.0, 2.0, 3, 2)
     nodes = np.array(m.nodes)
@@ -186,8 +186,8 @@ def test_nodal_projection_is_exact_for_bilinear_fields_and_fields_are_right():
 
 
 def test_checkpoint_write_is_atomic_and_bad_files_are_clear(tmp_path):
-    from macro import State
-    from taichi_gem.checkpoint import load_checkpoint, save_checkpoint
+    from taichi_gem.macro import State
+    from taichi_gem.io.checkpoint import load_checkpoint, save_checkpoint
 
     st = State(np.arange(4.0), np.ones((4, 3)), -np.ones((4, 3)), np.zeros((4, 3, 3)))
     save_checkpoint(tmp_path / "c.npz", step=3, load_factor=0.25, state=st,
@@ -288,10 +288,10 @@ def test_a_run_killed_inside_a_load_step_resumes_from_its_last_substep(ti_runtim
     """With ``checkpoint_minutes = 0`` every committed sub-step is checkpointed; a run killed
     after the first half of load step 3 resumes there (not at step 2) to the same result
     as the run that was not killed: same CSV rows, same sub-step and iteration counts."""
-    import macro.solver as ms
-    import taichi_gem.checkpoint as cp
-    from taichi_gem.checkpoint import load_checkpoint
-    from taichi_gem.cmd_run import run_scene
+    import taichi_gem.macro.solver as ms
+    import taichi_gem.io.checkpoint as cp
+    from taichi_gem.io.checkpoint import load_checkpoint
+    from taichi_gem.cli.run import run_scene
 
     real_step, real_save = ms.solve_step, cp.save_checkpoint
     calls = []
@@ -341,8 +341,8 @@ def test_carry_substep_starts_a_load_step_at_twice_the_last_substep(ti_runtime, 
     last quarter) instead of the whole step: one failed trial fewer per load step, the
     same converged sub-steps, so the same CSV rows (to the cells' tolerance). A run stopped after step 2 resumes with
     the carried size from its checkpoint (the same trials as the run that was not)."""
-    import macro.solver as ms
-    from taichi_gem.cmd_run import run_scene
+    import taichi_gem.macro.solver as ms
+    from taichi_gem.cli.run import run_scene
 
     real_step = ms.solve_step
     calls = []
@@ -384,7 +384,7 @@ def test_carry_substep_starts_a_load_step_at_twice_the_last_substep(ti_runtime, 
 
 
 def test_the_run_line_states_what_the_result_owes_to_the_rescue_tolerance(tmp_path):
-    from taichi_gem.cmd_run import _flow_note
+    from taichi_gem.cli.run import _flow_note
 
     assert _flow_note(tmp_path) == ""  # no run.json
     (tmp_path / "run.json").write_text(json.dumps({"flowed_cells": 0}))
@@ -397,8 +397,8 @@ def test_the_run_line_states_what_the_result_owes_to_the_rescue_tolerance(tmp_pa
 
 
 def test_a_resumed_trial_log_from_before_new_columns_gets_them_as_nan(tmp_path):
-    from taichi_gem.cmd_run import _trial_log
-    from taichi_gem.fe2 import TRIAL_COLUMNS
+    from taichi_gem.cli.run import _trial_log
+    from taichi_gem.coupling.fe2 import TRIAL_COLUMNS
 
     old_head = ",".join(("load_step",) + TRIAL_COLUMNS[:-2])
     path = tmp_path / "trials.csv"
@@ -414,7 +414,7 @@ def test_a_resumed_trial_log_from_before_new_columns_gets_them_as_nan(tmp_path):
 
 
 def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
-    from taichi_gem.cmd_run import build_problem
+    from taichi_gem.cli.run import build_problem
 
     text = TINY.replace("[solver]", "[solver]\nrescue_restarts = 3\nrescue_tol_stall = 0.05")
     text = text.replace(
@@ -438,15 +438,15 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
 
 
 @pytest.mark.parametrize("module, func, kw, line, value", [
-    ("macro.solver", "solve_step", "backtracks", "backtracks = 2", 2),
-    ("taichi_gem.fe2", "solve_path", "follow", "path_following = 7", 7),
-    ("macro.solver", "solve_step", "strain_tol", "strain_tol = 0.05", 0.05),
+    ("taichi_gem.macro.solver", "solve_step", "backtracks", "backtracks = 2", 2),
+    ("taichi_gem.coupling.fe2", "solve_path", "follow", "path_following = 7", 7),
+    ("taichi_gem.macro.solver", "solve_step", "strain_tol", "strain_tol = 0.05", 0.05),
 ])
 def test_solver_keys_reach_the_newton_and_the_path(ti_runtime, tmp_path, monkeypatch, module,
                                                    func, kw, line, value):
     import importlib
 
-    from taichi_gem.cmd_run import run_scene
+    from taichi_gem.cli.run import run_scene
 
     mod = importlib.import_module(module)
     seen = []

@@ -1,4 +1,4 @@
-"""Renders and figures (taichi_gem.render, taichi_gem.figures, probes of taichi-gem run):
+"""Renders and figures (taichi_gem.pictures.render, taichi_gem.pictures.figures, probes of taichi-gem run):
 the geometry drawn is checked in numpy, the PNGs for content, the specimen curves against
 elasticity."""
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_gem import render
+from taichi_gem.pictures import render
 
 
 def _ink(path, dark=0.8):
@@ -149,9 +149,9 @@ def test_run_writes_every_promised_figure(ti_runtime, tmp_path, capsys):
     """A bonded hexagonal specimen compressed by 0.5 %: figures of both render steps exist
     and are not blank; the specimen curve lies between the uniaxial-stress and the
     constrained modulus of the hexagonal lattice, lambda + 2 mu = (sqrt 3 / 4)(3 kn + kt)."""
-    from taichi_gem.cli import main
-    from taichi_gem.figures import make_figures
-    from taichi_gem.probes import read_snapshot
+    from taichi_gem.cli.main import main
+    from taichi_gem.pictures.figures import make_figures
+    from taichi_gem.io.probes import read_snapshot
 
     scene = tmp_path / "s.toml"
     scene.write_text(SCENE)
@@ -190,8 +190,8 @@ def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
     compression, and the peak deviator rises with the confining pressure (paper Fig. 10;
     measured 0.625 and 0.737 MPa, 0.410 at 0.2 MPa, on an AMD EPYC; 0.687, 0.769 and
     0.585 on an Intel Xeon with fast_math on, docs/examples.md)."""
-    from taichi_gem.cmd_example import run_biaxial
-    from taichi_gem.figures import specimen_curves
+    from taichi_gem.cli.example import run_biaxial
+    from taichi_gem.pictures.figures import specimen_curves
 
     out = tmp_path / "biaxial"
     folders = run_biaxial(out, [0.3, 0.4], progress=False, log=lambda *a: None)
@@ -234,8 +234,8 @@ def test_the_biaxial_examples_share_one_retry_policy():
     run with the same defaults of every retry mechanism, only rtol differs."""
     import tomllib
 
-    from taichi_gem.cmd_example import biaxial_scene, scene_path
-    from taichi_gem.scene import CELL_SOLVER_KEYS, parse_scene
+    from taichi_gem.cli.example import biaxial_scene, scene_path
+    from taichi_gem.io.scene import CELL_SOLVER_KEYS, parse_scene
 
     for name in ("biaxial", "bending"):
         data = tomllib.loads(scene_path(name).read_text())

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from conftest import tol
 
-from taichi_gem import generate as gen
-from taichi_gem.packing import Packing, hexagonal_packing, read_packing, write_packing
-from taichi_gem.sizes import DEFAULT_GRADING, Grading, GradingError, diameters
+from taichi_gem.packing import generate as gen
+from taichi_gem.packing.disks import Packing, hexagonal_packing, read_packing, write_packing
+from taichi_gem.packing.grading import DEFAULT_GRADING, Grading, GradingError, diameters
 
 P, KN = 0.2, 50.0
 
@@ -275,7 +275,7 @@ def _cli_flags():
 
 
 def test_cli_writes_a_readable_deterministic_file(ti_runtime, tmp_path, capsys):
-    from taichi_gem.cli import main
+    from taichi_gem.cli.main import main
 
     outs = [tmp_path / "a.csv", tmp_path / "b.csv"]
     for out in outs:
@@ -307,7 +307,7 @@ def test_cli_writes_a_readable_deterministic_file(ti_runtime, tmp_path, capsys):
     (["--out", "x.csv"], "exactly one of --n"),
 ])
 def test_cli_bad_arguments(argv, match, capsys):
-    from taichi_gem.cli import main
+    from taichi_gem.cli.main import main
 
     assert main(["pack", *argv]) == 2
     err = capsys.readouterr().err.strip()

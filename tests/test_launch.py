@@ -1,4 +1,4 @@
-"""Cached kernel launches (taichi_gem/launch.py): the same kernel on the same data as
+"""Cached kernel launches (taichi_gem/runtime/launch.py): the same kernel on the same data as
 Taichi's own launch path, bit for bit, and no stale entry."""
 
 import gc
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from taichi_gem import backend
+from taichi_gem.runtime import backend
 import launch_kernels as lk
 
 
@@ -125,9 +125,9 @@ def test_a_sub_stepped_batch_gives_the_same_bits(ti_runtime, monkeypatch):
     tangent after it and a FIRE relaxation of shaken cells: the same bits."""
     from cells import jammed_hex
 
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.params import ContactParams, SolverSettings
-    from taichi_gem.relax import relax
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams, SolverSettings
+    from taichi_gem.cell.relax import relax
 
     cells = [jammed_hex(6, 6, seed=3), jammed_hex(8, 6, seed=8), jammed_hex(6, 6, seed=6)]
     settings = SolverSettings(max_substeps=2, compact_fraction=0.9, max_newton=25)

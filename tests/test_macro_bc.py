@@ -1,9 +1,9 @@
-"""macro.bc: load signs, consistent edge forces, reactions and closed-form columns."""
+"""taichi_gem.macro.bc: load signs, consistent edge forces, reactions and closed-form columns."""
 
 import numpy as np
 import pytest
 
-from macro import (
+from taichi_gem.macro import (
     Dirichlet,
     LinearElastic,
     Loads,

@@ -1,11 +1,11 @@
-"""macro.elements / macro.assembly: closed forms (patch test), rates (manufactured solution)."""
+"""taichi_gem.macro.elements / taichi_gem.macro.assembly: closed forms (patch test), rates (manufactured solution)."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 
-from macro import (
+from taichi_gem.macro import (
     Dirichlet,
     LinearElastic,
     Loads,
@@ -156,7 +156,7 @@ def test_manufactured_solution_convergence_rates():
 
 @pytest.mark.parametrize("thickness", [1.0, 2.5])
 def test_body_force_total_equals_integral(thickness):
-    from macro import assemble_body_force
+    from taichi_gem.macro import assemble_body_force
 
     mesh, _, _ = distorted_mesh()
     f = assemble_body_force(quadrature(mesh), np.array([0.3, -0.7]), thickness)

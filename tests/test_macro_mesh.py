@@ -1,4 +1,4 @@
-"""macro.mesh: structured mesher, Gmsh reading, validation, and the import boundary."""
+"""taichi_gem.macro.mesh: structured mesher, Gmsh reading, validation, and the import boundary."""
 
 import dataclasses
 import os
@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import macro
-from macro.mesh import Mesh, read_mesh, rectangle, signed_areas
+from taichi_gem import macro
+from taichi_gem.macro.mesh import Mesh, read_mesh, rectangle, signed_areas
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -174,14 +174,14 @@ def test_read_mesh_errors_name_the_file(tmp_path):
 
 def test_import_macro_loads_no_heavy_backends():
     code = (
-        "import sys, macro; "
+        "import sys, taichi_gem.macro; "
         "print(','.join(m for m in ('taichi', 'pyvista', 'meshio', 'matplotlib') "
         "if m in sys.modules))"
     )
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env,
                          capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "", f"import macro loaded: {out.stdout.strip()}"
+    assert out.stdout.strip() == "", f"import taichi_gem.macro loaded: {out.stdout.strip()}"
 
 
 def test_public_names_exist():

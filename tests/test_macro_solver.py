@@ -1,9 +1,9 @@
-"""macro.solver: Newton convergence order, total-increment trials, bisection and its floor."""
+"""taichi_gem.macro.solver: Newton convergence order, total-increment trials, bisection and its floor."""
 
 import numpy as np
 import pytest
 
-from macro import (
+from taichi_gem.macro import (
     Dirichlet,
     LinearElastic,
     Loads,
@@ -308,7 +308,7 @@ def test_a_strain_trust_region_shortens_an_overshooting_correction_before_it_fai
     assert np.abs(stuck.strain).max() <= low
 
     # pinned by rounding: a tiny positive room (scale 1e-6) ends it just the same
-    import macro.solver as ms
+    import taichi_gem.macro.solver as ms
 
     real = ms._trust_scale
     try:
@@ -451,7 +451,7 @@ def test_strain_tol_catches_a_soft_point_that_the_residual_test_misses():
     ``strain_tol = 1e-4`` goes on until the strain error is ~1e-4 of the step's largest
     strain (exact: eps_A = U k_B / (k_A + k_B), k_A = 1, k_B = 100, h = 1: one stress in
     series)."""
-    from macro import Traction
+    from taichi_gem.macro import Traction
 
     mesh = rectangle(2.0, 1.0, 2, 1)
     quad = quadrature(mesh)

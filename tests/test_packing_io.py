@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from taichi_gem.packing import Packing, PackingError, hexagonal_packing, read_packing, write_packing
+from taichi_gem.packing.disks import Packing, PackingError, hexagonal_packing, read_packing, write_packing
 
 
 def test_round_trip_is_exact(tmp_path):

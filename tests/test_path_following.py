@@ -1,4 +1,4 @@
-"""macro.control: path following past a snap-back, against the closed form of a softening bar.
+"""taichi_gem.macro.control: path following past a snap-back, against the closed form of a softening bar.
 
 A bar of n elements of length h in uniaxial tension, pulled by its right end U = lambda U_max.
 One element softens linearly after its peak (slope -H) down to zero stress; the others stay
@@ -17,9 +17,9 @@ cannot jump to the far branch either.
 import numpy as np
 import pytest
 
-from macro import (Dirichlet, Loads, MaterialFailure, gauss_strain, quadrature, rectangle,
+from taichi_gem.macro import (Dirichlet, Loads, MaterialFailure, gauss_strain, quadrature, rectangle,
                    solve_path)
-from macro.control import AffineLoads, local_control, solve_step_controlled, strain_norm
+from taichi_gem.macro.control import AffineLoads, local_control, solve_step_controlled, strain_norm
 
 E_MOD, H_SOFT, N_EL, H_EL = 100.0, 50.0, 5, 1.0  # MPa, MPa, elements, mm
 WEAK = 2  # the softening element
@@ -127,7 +127,7 @@ def test_controlled_step_hits_its_target_and_is_exact_for_a_linear_body():
     closed form lambda = dtau / (U_MAX / (n h)) and Newton needs one solve."""
     mesh, quad, mat, loads = bar()
     mat.peaks[:] = 1e9  # elastic everywhere
-    from macro import initial_state
+    from taichi_gem.macro import initial_state
 
     state = initial_state(mesh, mat, quad)
     affine = AffineLoads(mesh, quad, loads.scaled, 0.0, 1.0)
@@ -218,7 +218,7 @@ def two_moduli_step(**newton):
     10 dtau (one stress in series)."""
     from dataclasses import replace as dc_replace
 
-    from macro import initial_state
+    from taichi_gem.macro import initial_state
 
     mesh = rectangle(2 * H_EL, 1.0, 2, 1)
     quad = quadrature(mesh)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import PRECISION, tol
-from taichi_gem.params import ContactParams
+from taichi_gem.cell.params import ContactParams
 
 F64 = pytest.mark.skipif(PRECISION != "float64", reason="iteration counts and start "
                          "residuals are float64 properties (float32's floor is 100 eps kn L)")
@@ -16,8 +16,8 @@ PARAMS = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
 
 
 def cell(n=1):
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.packing import read_packing
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.disks import read_packing
 
     return CellBatch([read_packing("taichi_gem/data/rve200.csv")] * n, PARAMS)
 
@@ -37,7 +37,7 @@ def loaded(steps=2, tangent=True):
 @F64
 def test_the_predicted_start_saves_newton_iterations_and_reaches_the_same_state(
         ti_runtime, monkeypatch):
-    from taichi_gem import solver
+    from taichi_gem.cell import solver
 
     b = loaded()
     state = b.state_dict()
@@ -61,7 +61,7 @@ def test_the_predicted_start_residual_is_a_small_part_of_the_affine_one(ti_runti
     """From an equilibrium with its tangent, the start du = X dE leaves a residual of a few
     per cent of the affine start's (X is the derivative at the last trial state, solved
     to tangent_rtol: first order in dE with a small constant), at every step size."""
-    from taichi_gem import solver
+    from taichi_gem.cell import solver
 
     b = loaded()
     state = b.state_dict()
@@ -81,7 +81,7 @@ def test_the_predicted_start_residual_is_a_small_part_of_the_affine_one(ti_runti
 def test_the_warm_tangent_equals_the_cold_one(ti_runtime, monkeypatch):
     """The condensation solves started from the last tangent's solution give the tangent
     the cold ones give, to the solves' tolerance (tangent_rtol 1e-6: C to ~2e-7)."""
-    from taichi_gem import solver
+    from taichi_gem.cell import solver
 
     b = loaded()
     b.solve(STEP)
@@ -110,7 +110,7 @@ def test_a_cycling_cell_is_relaxed_at_its_second_escape(ti_runtime, monkeypatch)
     """The shipped 200-disk cell's fourth compression step cycles between contact states
     (rejected steps, escapes); relaxed after its second escape it converges in half the
     Newton iterations of the 25-iteration window alone."""
-    from taichi_gem import solver
+    from taichi_gem.cell import solver
 
     its = {}
     for rule, escapes in (("cycle", solver.CYCLE_ESCAPES), ("window", 10**9)):
@@ -127,7 +127,7 @@ def test_a_bonded_cell_starts_from_its_plain_start(ti_runtime):
     lead a brittle cell near its strength to its broken branch early)."""
     from cells import jammed_hex
 
-    from taichi_gem.batch import CellBatch
+    from taichi_gem.cell.batch import CellBatch
 
     b = CellBatch([jammed_hex(6, 6, seed=3)] * 2, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0,
                                                                 cn=0.1, ct=0.1))
@@ -146,8 +146,8 @@ def test_a_predicted_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
     beside two other cells (which take other steps)."""
     from cells import jammed_hex
 
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.packing import read_packing
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.disks import read_packing
 
     p = read_packing("taichi_gem/data/rve200.csv")
     out = []

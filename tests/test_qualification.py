@@ -89,9 +89,9 @@ def test_indicators(study):
 def test_loading_resumes_bitwise_from_its_progress_file(ti_runtime, tmp_path):
     """A study killed after some |xi| targets and started again with the same progress
     file ends with the same stresses, bit for bit, as one that never stopped."""
-    from taichi_gem import generate, packing
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.params import ContactParams, SolverSettings
+    from taichi_gem.packing import disks as packing, generate
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams, SolverSettings
 
     mod = _load_example()
     pk = packing.read_packing(generate.default_packing_path())

@@ -1,5 +1,5 @@
 """The ``taichi-gem rve`` contract: file formats, the first row, the tangent file, and
-one-line errors for bad input (run in-process through taichi_gem.cli.main)."""
+one-line errors for bad input (run in-process through taichi_gem.cli.main.main)."""
 
 import math
 import subprocess
@@ -8,16 +8,16 @@ import sys
 import numpy as np
 import pytest
 
-from taichi_gem.cli import main
-from taichi_gem.packing import hexagonal_packing, write_packing
-from taichi_gem.rve import COLUMNS
+from taichi_gem.cli.main import main
+from taichi_gem.packing.disks import hexagonal_packing, write_packing
+from taichi_gem.cell.rve import COLUMNS
 
 SHIPPED = None
 
 
 @pytest.fixture(scope="module")
 def shipped():
-    from taichi_gem.generate import default_packing_path
+    from taichi_gem.packing.generate import default_packing_path
 
     return str(default_packing_path())
 
@@ -100,7 +100,7 @@ def test_console_script_runs_without_traceback(tmp_path):
 def test_a_compressive_strain_may_be_written_with_a_leading_minus():
     """``--strain -1,0,0`` (what a user types for compression) is the value of --strain,
     not an unknown option."""
-    from taichi_gem.cli import _glue_negative_values, build_parser
+    from taichi_gem.cli.main import _glue_negative_values, build_parser
 
     argv = _glue_negative_values(["rve", "p.csv", "--strain", "-1,0,-.5", "--to", "0.01",
                                   "--steps", "2", "--out", "c.csv"])
@@ -115,11 +115,11 @@ def test_isotropic_compression_keeps_the_assembly_and_reaches_the_pressure(ti_ru
     assembly), the cell shrank by the strain reported, and a batch built from the written
     packing re-equilibrates under the frictional law to S11 = S22 = -0.3 MPa within the
     tolerance (frictionless: there is no tangential history to lose)."""
-    from taichi_gem.batch import CellBatch
-    from taichi_gem.generate import default_packing_path
-    from taichi_gem.packing import read_packing
-    from taichi_gem.params import ContactParams, SolverSettings
-    from taichi_gem.rve import compress_isotropically
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.packing.generate import default_packing_path
+    from taichi_gem.packing.disks import read_packing
+    from taichi_gem.cell.params import ContactParams, SolverSettings
+    from taichi_gem.cell.rve import compress_isotropically
 
     pk = read_packing(default_packing_path())
     law = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
@@ -143,8 +143,8 @@ def test_backend_flags_default_to_the_process_runtime(monkeypatch):
     has (so a script or a float32 test session can call main), else on cpu / float64."""
     from types import SimpleNamespace
 
-    from taichi_gem import backend
-    from taichi_gem.cli import fill_backend_defaults
+    from taichi_gem.runtime import backend
+    from taichi_gem.cli.main import fill_backend_defaults
 
     monkeypatch.setattr(backend, "_runtime", None)
     a = SimpleNamespace(arch=None, precision=None)

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from cells import jammed_hex
-from taichi_gem.packing import Packing, hexagonal_packing, read_packing
-from taichi_gem.params import ContactParams, SolverSettings
+from taichi_gem.packing.disks import Packing, hexagonal_packing, read_packing
+from taichi_gem.cell.params import ContactParams, SolverSettings
 
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
 U12 = np.array([[0.0, 0.5], [0.5, 0.0]])
@@ -23,13 +23,13 @@ MIXED = np.array([[1.0, 0.5], [0.5, -0.5]])  # extension, compression and shear 
 
 
 def _batch(packings, params=ContactParams(), settings=SolverSettings(tol_eq=1e-8), **kw):
-    from taichi_gem.batch import CellBatch
+    from taichi_gem.cell.batch import CellBatch
 
     return CellBatch(packings, params, settings, **kw)
 
 
 def _rve200():
-    from taichi_gem.generate import default_packing_path
+    from taichi_gem.packing.generate import default_packing_path
 
     return read_packing(default_packing_path())
 
@@ -37,7 +37,7 @@ def _rve200():
 def _converged_or_flagged(b, rep, what):
     assert np.all(np.isfinite(b.stress())), f"{what}: NaN stress"
     assert np.all(np.isfinite(rep.residual)), f"{what}: NaN residual"
-    from taichi_gem.kernels_neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+    from taichi_gem.cell.kernels.neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
 
     bad = ~np.asarray(rep.converged, dtype=bool)
     err = np.asarray(rep.error)[bad]
@@ -96,8 +96,8 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     off here: a zero step has nothing to cut) and the same trial converges; a second
     escalate() has nothing more to give (False); relax() gives the batch its own settings
     back; the rescue is counted. The default ladder is sub-steps, then restarts too."""
-    from macro import MaterialFailure
-    from taichi_gem.fe2 import CellMaterial
+    from taichi_gem.macro import MaterialFailure
+    from taichi_gem.coupling.fe2 import CellMaterial
 
     pk = _rve200()
     swollen = Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)
@@ -141,9 +141,9 @@ def test_fe2_rescue_lets_a_cell_without_equilibrium_flow_with_its_error_stated(t
     committed trial counts in the stated error (CellStats.flowed_cells, max_flow_residual),
     which a checkpoint carries (state_dict / load_state). With the tolerance at 0 the
     ladder has no such stage; with it, the default ladder ends with it."""
-    from macro import MaterialFailure
-    from taichi_gem.fe2 import CellMaterial
-    from taichi_gem.kernels_neighbors import ERR_LOOSE
+    from taichi_gem.macro import MaterialFailure
+    from taichi_gem.coupling.fe2 import CellMaterial
+    from taichi_gem.cell.kernels.neighbors import ERR_LOOSE
 
     pk = _rve200()
     swollen = Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)
@@ -189,7 +189,7 @@ def test_substep_strains_compose_to_the_step_exactly():
     """The k sub-step strains of solver.substep_strains, and the uneven parts of a step
     (solver.segment_strain), are symmetric and their cell matrices compose to (I + dE) H0
     to roundoff, for a step of 1 % mixed strain."""
-    from taichi_gem.solver import segment_strain, substep_strains
+    from taichi_gem.cell.solver import segment_strain, substep_strains
 
     dE = 1e-2 * MIXED
     for k in (2, 3, 8):
@@ -218,7 +218,7 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     touched. A jammed 64-disk cell, 2e-3 compression with shear: sub-stepping changes the
     answer (the incremental springs see two steps instead of one) by 6e-6 of the stress,
     far above the roundoff."""
-    from taichi_gem.solver import substep_strains
+    from taichi_gem.cell.solver import substep_strains
 
     pk = jammed_hex(8, 8, seed=3)
     dE = -2e-3 * U22 + 2e-3 * U12
@@ -309,8 +309,8 @@ def test_a_collapsing_cell_gets_through_at_the_substep_floor(ti_runtime, monkeyp
     it to tol_eq. Sub-steps above the floor keep the fail-fast 1 x 500."""
     from pathlib import Path
 
-    from taichi_gem import kernels_neighbors as kn_
-    from taichi_gem import solver
+    from taichi_gem.cell.kernels import neighbors as kn_
+    from taichi_gem.cell import solver
 
     data = np.load(Path(__file__).parent / "data" / "collapse_gp170.npz")
     state = {k[len("state_"):]: data[k] for k in data.files if k.startswith("state_")}
@@ -369,7 +369,7 @@ def test_substeps_in_a_compact_batch_give_the_same_bits(ti_runtime):
     """Five bonded bend200 cells; cell 2 takes the bond-cascade step of the test above
     (fails whole, gets through in sub-steps, with restarts allowed at the finest level), the
     others a fifth of it (whole step). Cell 2 holds a fifth of the disks, so its sub-steps
-    run in a compact batch of its own (settings.compact_fraction = 0.25, taichi_gem.compact).
+    run in a compact batch of its own (settings.compact_fraction = 0.25, taichi_gem.cell.compact).
     A small skin (0.05) makes its lists rebuild during the sub-steps (40 rebuilds). Against
     the same sequence in the big batch (compact_fraction = 0) -- the step, a re-solve at
     1.01 times it (a macro Newton iteration: cell 2 goes straight to its sub-steps, from the
@@ -423,8 +423,8 @@ def test_growing_the_neighbour_slots_keeps_every_cells_trial_state(ti_runtime):
     1, outside the rebuild, keeps its trial contacts, mates and residual (before, the
     reallocation cleared them and a commit would have folded zero forces and no bonds in),
     and both cells commit to the same state as without the growth."""
-    from taichi_gem import kernels_neighbors as kn_
-    from taichi_gem import solver
+    from taichi_gem.cell.kernels import neighbors as kn_
+    from taichi_gem.cell import solver
 
     pk = jammed_hex(6, 6, seed=5)
     b, ref = (_batch([pk, pk], ContactParams(cn=0.1, ct=0.1)) for _ in range(2))
@@ -462,7 +462,7 @@ def test_compact_write_back_grows_the_neighbour_slots(ti_runtime):
     """A compact batch whose neighbour lists outgrew the big batch's slots (forced here)
     writes back into a batch with as many slots, every cell's lists and history unchanged,
     and the written-back cells solve to the same bits as before."""
-    from taichi_gem import compact, solver
+    from taichi_gem.cell import compact, solver
 
     b = _batch([jammed_hex(6, 6, seed=s) for s in (1, 2, 3, 4)])
     assert b.solve(np.zeros((2, 2))).all_converged
@@ -562,7 +562,7 @@ def test_float32_on_a_long_path_tracks_float64(tmp_path):
     5e-3 of the float64 one (of max |S11|; measured 2.9e-3, against 3.5e-4 for float64 at
     the same loose tolerance: the slip history of a frictional cell amplifies the 7-digit
     rounding, without a drift: the error is not larger at the end than midway)."""
-    from taichi_gem.generate import default_packing_path
+    from taichi_gem.packing.generate import default_packing_path
 
     curves = {}
     for prec, tol_eq in (("float64", "1e-8"), ("float32", "1e-4")):
@@ -587,7 +587,7 @@ def test_a_trial_past_its_allowance_of_failed_cells_abandons_the_rest(ti_runtime
     so a trial its caller will throw away stops early; within the allowance the solve is
     the one without it, bit for bit. Two cells (max_newton 10, 4 sub-steps at most): A
     needs three sub-steps of its step, B fails at the floor while A is still going."""
-    from taichi_gem.kernels_neighbors import ERR_ABANDONED
+    from taichi_gem.cell.kernels.neighbors import ERR_ABANDONED
 
     P = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
     shape = np.array([[-1.0, 0.3], [0.3, -0.5]])

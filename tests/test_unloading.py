@@ -1,9 +1,9 @@
-"""Unloading to zero load under displacement control (taichi_gem.unloading)."""
+"""Unloading to zero load under displacement control (taichi_gem.coupling.unloading)."""
 
 import numpy as np
 import pytest
 
-from taichi_gem.unloading import MAX_EXTRA, UnloadingError, next_factor, projected_load
+from taichi_gem.coupling.unloading import MAX_EXTRA, UnloadingError, next_factor, projected_load
 
 
 def drive(load_of, peak_factors, steps, tol=1e-3):

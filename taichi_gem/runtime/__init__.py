@@ -1,0 +1,1 @@
+"""The Taichi runtime: backend initialisation (arch, precision) and cheap kernel launches."""
