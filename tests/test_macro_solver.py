@@ -308,15 +308,15 @@ def test_a_strain_trust_region_shortens_an_overshooting_correction_before_it_fai
     assert np.abs(stuck.strain).max() <= low
 
     # pinned by rounding: a tiny positive room (scale 1e-6) ends it just the same
-    import taichi_gem.macro.solver as ms
+    import taichi_gem.macro.newton as ms
 
-    real = ms._trust_scale
+    real = ms.trust_scale
     try:
-        ms._trust_scale = lambda *a: min(real(*a), 1e-6)
+        ms.trust_scale = lambda *a: min(real(*a), 1e-6)
         pinned = solve_step(mesh, m := Cubic(mesh.n_gp, k=K_SOFT), initial_state(mesh, m),
                             loading(1.0), max_strain_growth=growth, **kw)
     finally:
-        ms._trust_scale = real
+        ms.trust_scale = real
     assert not pinned.converged and "trust region" in pinned.message, pinned.message
     assert pinned.iterations == 1, pinned.iterations
 

@@ -33,7 +33,8 @@ from taichi_gem.macro.elements import (
 )
 from taichi_gem.macro.material import LinearElastic, MaterialFailure, MaterialPoint, lame_parameters
 from taichi_gem.macro.mesh import Mesh, read_mesh, rectangle, signed_areas
-from taichi_gem.macro.solver import PathResult, State, StepResult, initial_state, solve_path, solve_step
+from taichi_gem.macro.newton import NewtonSettings, State, StepResult, newton_step
+from taichi_gem.macro.solver import LoadControl, PathResult, initial_state, solve_path, solve_step
 
 __all__ = [
     "Mesh",
@@ -65,6 +66,9 @@ __all__ = [
     "LinearElastic",
     "lame_parameters",
     "State",
+    "NewtonSettings",
+    "newton_step",
+    "LoadControl",
     "StepResult",
     "PathResult",
     "initial_state",

@@ -27,8 +27,9 @@ Newton step at ``(u, lambda)`` with ``R = f_int(u) - f(lambda)``, constraint
     du_f = a + dlam b,  du_d = dlam ubar
 
 so ``b`` is the response to a unit load factor with the prescribed dofs moving along. The
-step converges on the same tests as :func:`taichi_gem.macro.solver.solve_step`; the constraint is
-linear, so it holds to rounding after the first update.
+step is :func:`taichi_gem.macro.newton.newton_step` under :class:`IndirectControl`, with the
+same tests and safeguards as a step at a given load factor; the constraint is linear, so it
+holds to rounding after the first update.
 """
 
 from __future__ import annotations
@@ -38,12 +39,10 @@ import numpy as np
 from taichi_gem.macro.assembly import assemble_internal_force, assemble_stiffness
 from taichi_gem.macro.bc import constrained_dofs, external_force
 from taichi_gem.macro.elements import Quadrature, gauss_strain
-from taichi_gem.macro.material import MaterialFailure
-from taichi_gem.macro.solver import (TRUST_PINNED, State, StepResult, _factor, strain_converged,
-                          trust_region)
+from taichi_gem.macro.newton import NewtonSettings, State, StepResult, factor, newton_step
 
-__all__ = ["AffineLoads", "LocalControl", "follow", "local_control", "softest_point",
-           "solve_step_controlled", "strain_norm", "tangent_rate"]
+__all__ = ["AffineLoads", "IndirectControl", "LocalControl", "follow", "local_control",
+           "softest_point", "solve_step_controlled", "strain_norm", "tangent_rate"]
 
 
 class AffineLoads:
@@ -177,7 +176,7 @@ def _load_rate(lu, K, loads: AffineLoads, free) -> np.ndarray:
 def tangent_rate(quad: Quadrature, K, loads: AffineLoads, free) -> np.ndarray | None:
     """``du/dlambda`` (n_dofs,) of the linear problem with stiffness K (the prescribed dofs
     move with ``ubar``). None if K_ff is singular."""
-    lu = _factor(K, free)
+    lu = factor(K, free)
     if lu is None:
         return None
     b = np.zeros(quad.n_dofs)
@@ -186,23 +185,80 @@ def tangent_rate(quad: Quadrature, K, loads: AffineLoads, free) -> np.ndarray | 
     return b if np.all(np.isfinite(b)) else None
 
 
+class IndirectControl:
+    """The constraint of a step of indirect displacement control: ``tau`` grows by ``dtau``
+    from the committed state, the load factor ``lam0 + mu`` comes out (module docstring).
+
+    Attributes
+    ----------
+    fixed, free : int arrays
+        Constrained and free dofs.
+    """
+
+    label = "controlled step: "
+    controlled = True
+
+    def __init__(self, mesh, quad: Quadrature, loads: AffineLoads, control: LocalControl,
+                 dtau: float, thickness: float):
+        self.loads, self.control, self.dtau = loads, control, float(dtau)
+        self.quad, self.thickness = quad, thickness
+        self.fixed = loads.fixed
+        self.free = np.setdiff1d(np.arange(mesh.n_dofs), self.fixed)
+        self.v_f, self.v_d = control.v[self.free], control.v[self.fixed]
+
+    def predictor(self, state: State, K) -> tuple[np.ndarray, float] | None:
+        """From the committed state (``u_d`` may lag ``u_d0``: its lag linearized with the
+        committed tangent ``K``) one bordered solve; None if singular or if the control does
+        not see the load."""
+        loads, fixed = self.loads, self.fixed
+        u = state.u.copy()
+        u[fixed] = loads.u0
+        R = assemble_internal_force(self.quad, state.stress, self.thickness) - loads.f0
+        R = R + K[:, fixed] @ (loads.u0 - state.u[fixed])  # linearized lag of u_d
+        step = self._bordered(K, R[self.free], self.control(u - state.u) - self.dtau)
+        if step is None:
+            return None
+        return u + step[0], step[1]
+
+    def force(self, mu: float) -> np.ndarray:
+        """External force at load factor ``lam0 + mu``, N."""
+        return self.loads.at(mu)[1]
+
+    def correction(self, K, R_f, du_total) -> tuple[np.ndarray, float] | None:
+        """The bordered Newton step at constraint residual ``v . du_total - dtau``."""
+        return self._bordered(K, R_f, self.control(du_total) - self.dtau)
+
+    def load_factor(self, mu: float) -> float:
+        """``lam0 + mu``."""
+        return self.loads.lam0 + mu
+
+    def _bordered(self, K, R_f, g):
+        """(du (n_dofs,), dlam) of the bordered system at constraint residual g, or None."""
+        loads, free = self.loads, self.free
+        lu = factor(K, free)
+        if lu is None:
+            return None
+        with np.errstate(all="ignore"):
+            a = lu.solve(-R_f)
+        b = _load_rate(lu, K, loads, free)
+        den = float(self.v_f @ b + self.v_d @ loads.ubar)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))) or den == 0:
+            return None
+        dl = -(g + float(self.v_f @ a)) / den
+        du = np.zeros(self.quad.n_dofs)
+        du[free] = a + dl * b
+        du[self.fixed] = dl * loads.ubar
+        return du, dl
+
+
 def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: LocalControl,
                           dtau: float, *, quad: Quadrature, thickness: float = 1.0,
                           rtol: float = 1e-8, utol: float = 1e-8, atol: float = 1e-12,
                           uatol: float | None = None, max_iter: int = 25, backtracks: int = 0,
                           max_strain_growth: float = 0.0, strain_tol: float = 0.0,
-                          **_ignored):
+                          **_ignored) -> StepResult:
     """One step of indirect displacement control: ``tau`` grows by ``dtau`` from ``state``
     (the committed state at ``loads.lam0``), the load factor comes out.
-
-    The Newton corrections get the safeguards of :func:`taichi_gem.macro.solver.solve_step`: a
-    material failure at a corrected iterate halves the correction (``backtracks`` times at
-    most), and with ``max_strain_growth = g > 0`` a correction is shortened before its trial
-    so that no Gauss point's step strain exceeds g times the predictor's largest (widening
-    while iterates on it have a state, fixed after a failed trial; an iterate on the fixed
-    radius whose correction points out ends the step; :func:`taichi_gem.macro.solver.trust_region`).
-    A correction ``(du, dlambda)`` of the bordered system keeps the linear constraint
-    (``v . du = 0`` once it holds), so a shortened one does too.
 
     Parameters
     ----------
@@ -214,7 +270,8 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
     dtau : float
         Increment of the controlled strain (dimensionless).
     rtol, utol, atol, uatol, max_iter, thickness, backtracks, max_strain_growth, strain_tol
-        As in :func:`taichi_gem.macro.solver.solve_step` (other Newton keywords are ignored).
+        The fields of :class:`~taichi_gem.macro.newton.NewtonSettings` (other keywords are
+        ignored).
 
     Returns
     -------
@@ -222,118 +279,10 @@ def solve_step_controlled(mesh, material, state, loads: AffineLoads, control: Lo
         ``load_factor`` is the load factor reached (``loads.lam0 + dlambda``). Never raises
         on non-convergence; the material keeps its last trial (commit or revert it).
     """
-    fixed = loads.fixed
-    free = np.setdiff1d(np.arange(mesh.n_dofs), fixed)
-    v_f, v_d = control.v[free], control.v[fixed]
-    if uatol is None:
-        uatol = 1e-12 * float(np.ptp(mesh.nodes, axis=0).max())
-    history: list[float] = []
-    f_ext = loads.f0
-
-    def result(ok, st, r, ref, msg, its, mu):
-        return StepResult(ok, st, r, f_ext, its, tuple(history), ref, msg,
-                          load_factor=loads.lam0 + mu, controlled=True)
-
-    def bordered(K, R_f, g):
-        """(du (n_dofs,), dlam) of the bordered system at constraint residual g, or None."""
-        lu = _factor(K, free)
-        if lu is None:
-            return None
-        with np.errstate(all="ignore"):
-            a = lu.solve(-R_f)
-        b = _load_rate(lu, K, loads, free)
-        den = float(v_f @ b + v_d @ loads.ubar)
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))) or den == 0:
-            return None
-        dl = -(g + float(v_f @ a)) / den
-        du = np.zeros(mesh.n_dofs)
-        du[free] = a + dl * b
-        du[fixed] = dl * loads.ubar
-        return du, dl
-
-    # predictor with the committed tangent, from the committed state (u_d may lag u_d0)
-    u = state.u.copy()
-    u[fixed] = loads.u0
-    R = assemble_internal_force(quad, state.stress, thickness) - loads.f0
-    K = assemble_stiffness(quad, state.tangent, thickness)
-    R = R + K[:, fixed] @ (loads.u0 - state.u[fixed])  # linearized lag of u_d
-    step = bordered(K, R[free], control(u - state.u) - dtau)
-    if step is None:
-        return result(False, state, np.zeros(mesh.n_dofs), atol,
-                      "controlled step: singular committed tangent or the control does "
-                      "not see the load", 0, 0.0)
-    u += step[0]
-    mu = step[1]
-    iterations, modified, halved = 1, 0, 0
-    last = None  # the correction (du, dlambda) that led to u (None for the predictor)
-    cap, may_grow = np.inf, True  # the strain trust region (set at the predictor's trial)
-    trial = state
-    ref = atol
-    while True:
-        E_step = gauss_strain(quad, u - state.u)
-        try:
-            stress, tangent = material.trial(E_step)
-        except MaterialFailure as err:
-            if last is None or halved >= backtracks:
-                extra = f" ({halved} halvings of the correction)" if halved else ""
-                return result(False, trial, np.zeros(mesh.n_dofs), ref,
-                              f"controlled step: material failure{extra}: {err}",
-                              iterations, mu)
-            last = (0.5 * last[0], 0.5 * last[1])  # back along the correction
-            u -= last[0]
-            mu -= last[1]
-            halved += 1
-            continue
-        if max_strain_growth > 0:
-            if last is None:
-                peak = float(np.abs(E_step).max())
-                cap = max_strain_growth * peak if peak > 0 else np.inf
-            elif halved:  # a failed trial beyond: the radius stays here
-                cap, may_grow = min(cap, float(np.abs(E_step).max())), False
-        halved = 0
-        trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
-        _, f_ext = loads.at(mu)
-        R = assemble_internal_force(quad, trial.stress, thickness) - f_ext
-        reactions = np.zeros(mesh.n_dofs)
-        reactions[fixed] = R[fixed]
-        ref = max(float(np.linalg.norm(f_ext + reactions)), atol)
-        res = float(np.linalg.norm(R[free]))
-        history.append(res)
-        if not (np.isfinite(res) and np.all(np.isfinite(trial.tangent))):
-            return result(False, trial, reactions, ref,
-                          "controlled step: non-finite stress or tangent", iterations, mu)
-        g = control(u - state.u) - dtau
-        step = bordered(assemble_stiffness(quad, trial.tangent, thickness), R[free], g)
-        if step is None:
-            step = bordered(assemble_stiffness(quad, state.tangent, thickness), R[free], g)
-            modified += 1
-        if step is None:
-            return result(False, trial, reactions, ref,
-                          "controlled step: singular bordered system", iterations, mu)
-        du, dl = step
-        scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
-        if (res <= rtol * ref and np.linalg.norm(du[free]) <= max(utol * scale, uatol)
-                and strain_converged(quad, E_step, du, strain_tol, uatol)):
-            msg = f"controlled step converged in {iterations} iterations"
-            if modified:
-                msg += f" ({modified} with the committed tangent)"
-            return result(True, trial, reactions, ref, msg, iterations, mu)
-        if iterations >= max_iter:
-            return result(False, trial, reactions, ref,
-                          f"controlled step: no convergence in {max_iter} iterations "
-                          f"(|R| = {res:.3e} N, ref {ref:.3e} N)", iterations, mu)
-        if max_strain_growth > 0:
-            scale, cap = trust_region(quad, E_step, du, cap, may_grow)
-            if scale < TRUST_PINNED:
-                return result(False, trial, reactions, ref,
-                              "controlled step: the Newton correction leaves the strain trust "
-                              f"region (max_strain_growth = {max_strain_growth:g}) at once",
-                              iterations, mu)
-            du, dl = du * scale, dl * scale
-        u += du
-        mu += dl
-        last = (du, dl)
-        iterations += 1
+    settings = NewtonSettings(thickness, rtol, utol, atol, uatol, max_iter, backtracks,
+                              max_strain_growth, strain_tol)
+    constraint = IndirectControl(mesh, quad, loads, control, dtau, thickness)
+    return newton_step(mesh, material, state, constraint, quad, settings)
 
 
 def follow(mesh, material, loading, state, lam: float, lam_fail: float, failed, *,

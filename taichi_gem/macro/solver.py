@@ -1,33 +1,12 @@
-"""Quasi-static Newton solver for one load step, and a load path with step bisection.
+"""Quasi-static load steps at prescribed load factors, and a load path with step bisection.
 
-Algorithm of one step (from the committed state ``u_n``, stress ``Sigma_n``, tangent ``C_n``):
-
-1. Predictor: with the committed tangent, solve ``K_ff du_f = -(R_f(u_n) + K_fd du_d)``
-   where ``du_d`` is the change of the prescribed displacements and
-   ``R = f_int - f_ext`` uses the step's external load. Set ``u = u_n + du``.
-2. Iterate: ``E_step = B (u - u_n)`` (the TOTAL increment of the step, never an
-   accumulation of trial increments); ``Sigma, C = material.trial(E_step)``;
-   ``R = f_int(Sigma) - f_ext``; solve ``K_ff(C) du_f = -R_f``.
-   Converged when ``|R_f| <= rtol * max(|f_ext + r|, atol)`` (``r`` the reactions),
-   ``|du_f| <= max(utol * max(|u|, |u - u_n|), uatol)`` and, with ``strain_tol > 0``, no
-   component of any Gauss point's strain of ``du_f`` exceeds ``strain_tol`` times the
-   largest component of the step strain ``E_step``; the correction is then not applied, so the
-   material's last trial is exactly the returned state. Otherwise ``u_f += du_f``.
-
-``iterations`` counts linear solves applied to ``u`` (the predictor is the first), so a
-linear material converges in 1. Where the trial tangent is singular (a softening point at
-its limit, a cell whose contacts all slide in one direction), that iteration uses the
-committed tangent instead (a modified-Newton iteration: slower, but it goes on). With
-``backtracks > 0`` a :class:`~taichi_gem.macro.material.MaterialFailure` at a corrected iterate halves
-that correction (up to ``backtracks`` times) before it counts. With ``max_strain_growth =
-g > 0`` a correction is shortened, before it is tried, so that no Gauss-point strain
-increment of the step exceeds a radius, first g times the largest of the predictor's (a trust
-region: a softening tangent's correction can be many times too long); the radius widens
-while iterates on it have a state and the corrections point out, and stops widening at the
-first failed trial of the step, which then fixes it at the halved iterate. A
-:class:`~taichi_gem.macro.material.MaterialFailure`, a singular committed tangent too, a non-finite
-value or ``max_iter`` iterations end the step with
-``converged=False``; the caller (e.g. :func:`solve_path`) reverts the material and bisects.
+One step at a given load factor is :func:`taichi_gem.macro.newton.newton_step` under
+:class:`LoadControl`: the prescribed displacements and loads are those of the step's end,
+the predictor solves with the committed tangent ``K_ff du_f = -(R_f(u_n) + K_fd du_d)``
+(``du_d`` the change of the prescribed displacements, ``R = f_int - f_ext`` with the step's
+external load), and every correction ``K_ff du_f = -R_f``. :func:`solve_path` visits a
+sequence of load factors, halving a sub-step that fails and, past a snap-back, following the
+path under indirect control (:mod:`taichi_gem.macro.control`).
 """
 
 from __future__ import annotations
@@ -36,124 +15,16 @@ from dataclasses import dataclass, replace
 from typing import Callable, Sequence, Union
 
 import numpy as np
-import scipy.sparse.linalg as spla
 
-from taichi_gem.macro.assembly import assemble_internal_force, assemble_stiffness
+from taichi_gem.macro.assembly import assemble_internal_force
 from taichi_gem.macro.bc import Loads, constrained_dofs, external_force
-from taichi_gem.macro.elements import Quadrature, gauss_strain, quadrature
-from taichi_gem.macro.material import MaterialFailure, MaterialPoint
+from taichi_gem.macro.control import follow as follow_path
+from taichi_gem.macro.elements import Quadrature, quadrature
+from taichi_gem.macro.material import MaterialPoint
+from taichi_gem.macro.newton import NewtonSettings, State, StepResult, factor, newton_step
 
-__all__ = ["State", "StepResult", "PathResult", "initial_state", "solve_step", "solve_path"]
-
-# A trust-region scale below this leaves the iterate where it is (to a thousandth of the
-# correction): it sits on the radius with the correction pointing out, and a rounding-level
-# room (seen: ten repeats of one trial, scales of ~1e-6, in the full biaxial's step 17)
-# would repeat the same trial until max_iter. The step ends instead.
-TRUST_PINNED = 1e-3
-# An iterate on the strain trust region's radius, where every Gauss point had a state, whose
-# correction points out of it widens the radius by this factor (the standard expansion of a
-# trust region whose step was accepted on its boundary): the answer of a localising step can
-# lie beyond any fixed multiple of the predictor's strain (the full biaxial's step 17 failed
-# at its bisection floor on a fixed radius of 2x). A failed trial (halved away by
-# ``backtracks``) fixes the radius at the halved iterate for the rest of the step.
-TRUST_GROWTH = 2.0
-
-
-@dataclass(frozen=True, eq=False)
-class State:
-    """A mechanical state of the macro model (committed or trial).
-
-    Attributes
-    ----------
-    u : (n_dofs,) array
-        Nodal displacements, mm; dof ``2a + i``.
-    strain : (n_gp, 3) array
-        Total small strain ``B u``, Voigt, engineering shear.
-    stress : (n_gp, 3) array
-        Stress, MPa, tension-positive.
-    tangent : (n_gp, 3, 3) array
-        Material tangent at this state, MPa.
-    """
-
-    u: np.ndarray
-    strain: np.ndarray
-    stress: np.ndarray
-    tangent: np.ndarray
-
-    @property
-    def displacement(self) -> np.ndarray:
-        """Nodal displacements as (n_nodes, 2), mm."""
-        return self.u.reshape(-1, 2)
-
-
-@dataclass(frozen=True, eq=False)
-class StepResult:
-    """The outcome of :func:`solve_step`.
-
-    Attributes
-    ----------
-    converged : bool
-    state : State
-        The last trial state (the converged state if ``converged``).
-    reactions : (n_dofs,) array
-        Support forces on the body at the constrained dofs, N; zero on free dofs.
-    f_ext : (n_dofs,) array
-        External nodal forces of the step, N.
-    iterations : int
-        Linear solves applied to the displacement (predictor included).
-    residual_history : tuple of float
-        ``|R_f|`` in N after each material evaluation.
-    reference : float
-        ``max(|f_ext + r|, atol)`` at the last evaluation, N.
-    message : str
-        Why the step ended.
-    load_factor : float or None
-        Set by :func:`solve_path`.
-    attempt : (n_dofs,) array or None
-        The displacement of the last Newton iterate, also when the material failed there
-        (then ``state`` is the trial before it): where Newton tried to go. Path following
-        (:mod:`taichi_gem.macro.control`) picks its controlled point from it.
-    controlled : bool
-        True for a step of indirect displacement control (:mod:`taichi_gem.macro.control`: the load
-        factor came out of the step), False for one at a prescribed load factor.
-    """
-
-    converged: bool
-    state: State
-    reactions: np.ndarray
-    f_ext: np.ndarray
-    iterations: int
-    residual_history: tuple
-    reference: float
-    message: str
-    load_factor: float | None = None
-    attempt: np.ndarray | None = None
-    controlled: bool = False
-
-    @property
-    def u(self) -> np.ndarray:
-        """(n_dofs,) displacements, mm."""
-        return self.state.u
-
-    @property
-    def displacement(self) -> np.ndarray:
-        """(n_nodes, 2) displacements, mm."""
-        return self.state.displacement
-
-    @property
-    def stress(self) -> np.ndarray:
-        """(n_gp, 3) stress, MPa."""
-        return self.state.stress
-
-    @property
-    def strain(self) -> np.ndarray:
-        """(n_gp, 3) total strain."""
-        return self.state.strain
-
-    @property
-    def residual(self) -> float:
-        """Last free-dof residual norm, N (inf if none was computed)."""
-        return self.residual_history[-1] if self.residual_history else float("inf")
+__all__ = ["State", "StepResult", "PathResult", "LoadControl", "initial_state", "solve_step",
+           "solve_path"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -196,23 +67,69 @@ def initial_state(mesh, material: MaterialPoint, quad: Quadrature | None = None)
     return State(np.zeros(mesh.n_dofs), zero, np.asarray(stress), np.asarray(tangent))
 
 
-def _factor(K, free):
-    """LU of ``K_ff``; None if singular."""
-    try:
-        with np.errstate(all="ignore"):
-            return spla.splu(K[free][:, free].tocsc())
-    except RuntimeError:  # "Factor is exactly singular"
-        return None
-
-
 def _solve(K, free, rhs):
     """Solve ``K_ff x = rhs``; None if singular or non-finite."""
-    lu = _factor(K, free)
+    lu = factor(K, free)
     if lu is None:
         return None
     with np.errstate(all="ignore"):
         x = lu.solve(rhs)
     return x if np.all(np.isfinite(x)) else None
+
+
+class LoadControl:
+    """The constraint of a step at a prescribed load factor (``loads`` at the step's end):
+    the load factor does not move (``mu = 0``).
+
+    Attributes
+    ----------
+    fixed, free : int arrays
+        Constrained and free dofs.
+    values : (n_c,) array
+        Prescribed displacements at the end of the step, mm.
+    f_ext : (n_dofs,) array
+        External nodal force at the end of the step, N.
+    """
+
+    label = ""
+    controlled = False
+
+    def __init__(self, mesh, quad: Quadrature, loads: Loads, thickness: float):
+        self.fixed, self.values = constrained_dofs(mesh, loads.dirichlet)
+        self.free = np.setdiff1d(np.arange(mesh.n_dofs), self.fixed)
+        self.f_ext = external_force(mesh, quad, loads, thickness)
+        self.quad, self.thickness = quad, thickness
+
+    def predictor(self, state: State, K) -> tuple[np.ndarray, float] | None:
+        """``u_d`` at its end value, ``K_ff du_f = -(R_f + K_fd du_d)`` with the committed
+        tangent ``K``; None if that is singular."""
+        fixed, free = self.fixed, self.free
+        R = assemble_internal_force(self.quad, state.stress, self.thickness) - self.f_ext
+        du_d = self.values - state.u[fixed]
+        du_f = _solve(K, free, -(R[free] + K[free][:, fixed] @ du_d))
+        if du_f is None:
+            return None
+        u = state.u.copy()
+        u[fixed] = self.values
+        u[free] += du_f
+        return u, 0.0
+
+    def force(self, mu: float) -> np.ndarray:
+        """The step's external force (the load factor is fixed), N."""
+        return self.f_ext
+
+    def correction(self, K, R_f, du_total) -> tuple[np.ndarray, float] | None:
+        """``K_ff du_f = -R_f`` (prescribed dofs stay); None if singular."""
+        du_f = _solve(K, self.free, -R_f)
+        if du_f is None:
+            return None
+        du = np.zeros(self.quad.n_dofs)
+        du[self.free] = du_f
+        return du, 0.0
+
+    def load_factor(self, mu: float) -> None:
+        """None: :func:`solve_path` knows the step's load factor."""
+        return None
 
 
 def solve_step(
@@ -232,7 +149,7 @@ def solve_step(
     max_strain_growth: float = 0.0,
     strain_tol: float = 0.0,
 ) -> StepResult:
-    """Newton iterations for one quasi-static load step (see the module docstring).
+    """Newton iterations for one quasi-static load step to the totals ``loads``.
 
     Parameters
     ----------
@@ -245,43 +162,8 @@ def solve_step(
         Total prescribed displacements (mm) and loads of the end of this step.
     quad : Quadrature, optional
         Precomputed :func:`taichi_gem.macro.elements.quadrature` of ``mesh``.
-    thickness : float
-        mm.
-    rtol, atol : float
-        Relative and absolute (N) residual tolerance.
-    utol : float
-        Relative displacement-correction tolerance.
-    uatol : float, optional
-        Absolute displacement-correction tolerance, mm (default 1e-12 x the mesh's
-        bounding-box size), so that a step that stays at u = 0 can converge.
-    max_iter : int
-        Maximum number of linear solves.
-    backtracks : int
-        When the material fails (:class:`~taichi_gem.macro.material.MaterialFailure`) at a Newton
-        iterate after the first, the last correction is halved and the trial repeated, up
-        to this many times per iteration, before the step fails (0: fail at once). The
-        correction of a softening tangent can overshoot far into a region where the
-        material has no state (a cell without equilibrium), while a shorter one does not.
-    max_strain_growth : float
-        When > 0: a correction is scaled down (before its trial) to the longest one that
-        keeps every component of every Gauss point's step strain ``E_step`` within this
-        many times the largest component of the predictor's; 0 leaves corrections alone.
-        Near the solution corrections are small, so it does not slow convergence there. An
-        iterate on the radius whose correction points out of it widens the radius by
-        ``TRUST_GROWTH`` (once per iteration), until a trial fails (a
-        :class:`~taichi_gem.macro.material.MaterialFailure` halved away by ``backtracks``): from then
-        on the radius stays at (at most) the halved iterate's largest step strain, and an
-        iterate on it whose correction points out (a scale below ``TRUST_PINNED``) ends
-        the step (``converged=False``).
-
-    strain_tol : float
-        When > 0, a local test joins the two global ones: the next correction's strain, at
-        every Gauss point and in every component, is at most this fraction of the largest
-        step strain. In a softening band the macro stiffness is nearly zero, so a residual
-        within ``rtol`` (and a displacement correction small in norm) can stand for band
-        strains far from equilibrium; a state committed there leaves the next step a
-        correction its cells cannot take (docs/examples.md, the full 0.2 MPa biaxial).
-        0 (default): off.
+    thickness, rtol, utol, atol, uatol, max_iter, backtracks, max_strain_growth, strain_tol
+        The fields of :class:`~taichi_gem.macro.newton.NewtonSettings`.
 
     Returns
     -------
@@ -290,130 +172,10 @@ def solve_step(
         its last trial state; commit or revert it.
     """
     quad = quadrature(mesh) if quad is None else quad
-    fixed, values = constrained_dofs(mesh, loads.dirichlet)
-    free = np.setdiff1d(np.arange(mesh.n_dofs), fixed)
-    f_ext = external_force(mesh, quad, loads, thickness)
-    history: list[float] = []
-    if uatol is None:
-        uatol = 1e-12 * float(np.ptp(mesh.nodes, axis=0).max())  # mm
-
-    def result(ok, st, r, ref, msg, its):
-        return StepResult(ok, st, r, f_ext, its, tuple(history), ref, msg, attempt=u.copy())
-
-    # predictor with the committed tangent
-    R = assemble_internal_force(quad, state.stress, thickness) - f_ext
-    K = assemble_stiffness(quad, state.tangent, thickness)
-    du_d = values - state.u[fixed]
-    du_f = _solve(K, free, -(R[free] + K[free][:, fixed] @ du_d))
-    u = state.u.copy()
-    u[fixed] = values
-    ref = atol
-    if du_f is None:
-        return result(False, state, np.zeros_like(f_ext), ref, "singular committed tangent", 0)
-    u[free] += du_f
-    iterations, modified, halved = 1, 0, 0
-    du_last = None  # the correction that led to u (None for the predictor)
-    trial = state  # the last trial the material produced (returned if a later one fails)
-    cap, may_grow = np.inf, True  # the strain trust region (set at the predictor's trial)
-    while True:
-        E_step = gauss_strain(quad, u - state.u)
-        try:
-            stress, tangent = material.trial(E_step)
-        except MaterialFailure as err:
-            if du_last is None or halved >= backtracks:
-                extra = f" ({halved} halvings of the correction)" if halved else ""
-                return result(False, trial, np.zeros_like(f_ext), ref,
-                              f"material failure{extra}: {err}", iterations)
-            du_last = 0.5 * du_last  # back along the correction
-            u[free] -= du_last
-            halved += 1
-            continue
-        if halved and max_strain_growth > 0:  # a failed trial beyond: the radius stays here
-            cap, may_grow = min(cap, float(np.abs(E_step).max())), False
-        halved = 0
-        if du_last is None and max_strain_growth > 0:  # the predictor's trial: the radius
-            peak = float(np.abs(E_step).max())
-            cap = max_strain_growth * peak if peak > 0 else np.inf
-            may_grow = True
-        trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
-        f_int = assemble_internal_force(quad, trial.stress, thickness)
-        R = f_int - f_ext
-        reactions = np.zeros_like(f_ext)
-        reactions[fixed] = R[fixed]
-        ref = max(float(np.linalg.norm(f_ext + reactions)), atol)
-        res = float(np.linalg.norm(R[free]))
-        history.append(res)
-        if not (np.isfinite(res) and np.all(np.isfinite(trial.tangent))):
-            return result(False, trial, reactions, ref, "non-finite stress or tangent", iterations)
-        K = assemble_stiffness(quad, trial.tangent, thickness)
-        du_f = _solve(K, free, -R[free])
-        if du_f is None:  # e.g. a softening point at its limit: a modified-Newton iteration
-            du_f = _solve(assemble_stiffness(quad, state.tangent, thickness), free, -R[free])
-            modified += 1
-        if du_f is None:
-            return result(False, trial, reactions, ref,
-                          "singular tangent (the committed one too)", iterations)
-        scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
-        if (res <= rtol * ref and np.linalg.norm(du_f) <= max(utol * scale, uatol)
-                and strain_converged(quad, E_step, _full(u, free, du_f), strain_tol, uatol)):
-            msg = f"converged in {iterations} iterations"
-            if modified:
-                msg += f" ({modified} with the committed tangent: the trial one was singular)"
-            return result(True, trial, reactions, ref, msg, iterations)
-        if iterations >= max_iter:
-            msg = f"no convergence in {max_iter} iterations (|R| = {res:.3e} N, ref {ref:.3e} N)"
-            return result(False, trial, reactions, ref, msg, iterations)
-        if max_strain_growth > 0:
-            scale, cap = trust_region(quad, E_step, _full(u, free, du_f), cap, may_grow)
-            if scale < TRUST_PINNED:  # on the radius and pushing out: the same trial again
-                return result(False, trial, reactions, ref,
-                              "the Newton correction leaves the strain trust region "
-                              f"(max_strain_growth = {max_strain_growth:g}) at once", iterations)
-            du_f = du_f * scale
-        u[free] += du_f
-        du_last = du_f
-        iterations += 1
-
-
-def _full(u, free, du_f) -> np.ndarray:
-    """A full displacement vector shaped like ``u``: ``du_f`` on the free dofs, 0 elsewhere."""
-    full = np.zeros_like(u)
-    full[free] = du_f
-    return full
-
-
-def strain_converged(quad, e, du, strain_tol, uatol=0.0) -> bool:
-    """The local convergence test (``strain_tol`` of :func:`solve_step`): every component of
-    every Gauss point's strain of the correction ``du`` (full vector) is at most
-    ``strain_tol`` times the largest component of the step strain ``e``; True when off (0)
-    or when no dof of ``du`` exceeds ``uatol`` (mm: a correction at the rounding floor)."""
-    if strain_tol <= 0 or float(np.abs(du).max(initial=0.0)) <= uatol:
-        return True
-    peak = float(np.abs(e).max(initial=0.0))
-    return float(np.abs(gauss_strain(quad, du)).max(initial=0.0)) <= strain_tol * peak
-
-
-def trust_region(quad, e, du, cap, may_grow) -> tuple[float, float]:
-    """The strain trust region's ``(scale, cap)`` for a correction ``du`` (full vector: a
-    controlled step, :mod:`taichi_gem.macro.control`, moves the prescribed dofs too) from an iterate of
-    step strain ``e``: the scale of :func:`_trust_scale`, after widening the radius by
-    ``TRUST_GROWTH`` when the iterate sits on it, the correction points out and the radius
-    ``may_grow`` (no failed trial yet)."""
-    scale = _trust_scale(quad, e, du, cap)
-    if scale < 1 and may_grow and np.abs(e).max() >= (1 - 1e-9) * cap:
-        cap *= TRUST_GROWTH  # on the radius, the material fine there, pushing out
-        scale = _trust_scale(quad, e, du, cap)
-    return scale, cap
-
-
-def _trust_scale(quad, e, du, cap) -> float:
-    """The largest s in [0, 1] with |e + E(s du)| <= cap in every component of every
-    Gauss point, ``e`` the iterate's step strain, ``du`` a full displacement correction
-    (E linear in u: componentwise e + s d within [-cap, cap])."""
-    d = gauss_strain(quad, du)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        room = np.where(d > 0, (cap - e) / d, np.where(d < 0, (cap + e) / -d, np.inf))
-    return float(np.clip(room.min(), 0.0, 1.0))
+    settings = NewtonSettings(thickness, rtol, utol, atol, uatol, max_iter, backtracks,
+                              max_strain_growth, strain_tol)
+    return newton_step(mesh, material, state, LoadControl(mesh, quad, loads, thickness),
+                       quad, settings)
 
 
 def solve_path(
@@ -537,8 +299,6 @@ def solve_path(
             material.revert()
             at_floor = abs(dlam) / 2 < floor or span == 0
             if at_floor and follow > followed and span != 0:
-                from taichi_gem.macro.control import follow as follow_path
-
                 state, lam, subs, cuts = follow_path(
                     mesh, material, load_at, state, lam, lam + dlam, res, quad=quad,
                     max_steps=follow - followed, grow=grow, on_floor=on_floor,
