@@ -50,12 +50,27 @@ def _cold_tangent(b, op, rhs, warm, a):
     return None, np.ones(b.C)
 
 
-# lever -> (module, attribute, value when off)
+# lever -> (modules, attribute names, value when off): today's layout first, then that of
+# older commits (a worktree run with PYTHONPATH), so one script measures both
 LEVERS = {
-    "predictor": ("taichi_gem.cell.solver", "predictor_of", _no_predictor),
-    "warm_tangent": ("taichi_gem.cell.solver", "_warm_start", _cold_tangent),
-    "cycle": ("taichi_gem.cell.solver", "CYCLE_ESCAPES", 10**9),
+    "predictor": (("taichi_gem.cell.solver", "taichi_gem.solver"), ("predictor_of",),
+                  _no_predictor),
+    "warm_tangent": (("taichi_gem.cell.tangent", "taichi_gem.solver"),
+                     ("warm_start", "_warm_start"), _cold_tangent),
+    "cycle": (("taichi_gem.cell.solver", "taichi_gem.solver"), ("CYCLE_ESCAPES",), 10**9),
 }
+
+
+def _module(*names):
+    """The first of ``names`` that imports (the layouts of today and of older commits)."""
+    import importlib
+
+    for name in names:
+        try:
+            return importlib.import_module(name)
+        except ModuleNotFoundError:
+            continue
+    raise ModuleNotFoundError(names[0])
 
 
 def main(argv=None):
@@ -75,11 +90,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import taichi_gem
-    from taichi_gem.coupling import fe2
 
+    fe2 = _module("taichi_gem.coupling.fe2", "taichi_gem.fe2")
     taichi_gem.init(arch="cpu", precision="float64")
-    from taichi_gem.cli.run import run_scene
-    from taichi_gem.io.scene import parse_scene
+    run_scene = _module("taichi_gem.cli.run", "taichi_gem.cmd_run").run_scene
+    parse_scene = _module("taichi_gem.io.scene", "taichi_gem.scene").parse_scene
 
     here = Path(taichi_gem.__file__).resolve().parent
     scene_file = Path(args.scene) if args.scene else here / "data" / "scenes" / "biaxial.toml"
@@ -92,11 +107,10 @@ def main(argv=None):
     data["run"].pop("render_steps", None)  # no pictures
     if args.tangent_rtol is not None:
         data["cells"]["tangent_rtol"] = args.tangent_rtol
-    import importlib
-
     for name in args.off:
-        mod, attr, value = LEVERS[name]
-        setattr(importlib.import_module(mod), attr, value)
+        mods, attrs, value = LEVERS[name]
+        mod = _module(*mods)
+        setattr(mod, next(a for a in attrs if hasattr(mod, a)), value)
     scene = parse_scene(data, str(scene_file), scene_file.parent)
 
     trials = []  # per trial: (iterations (C,), krylov (C,)) of the equilibrium solve

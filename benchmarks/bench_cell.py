@@ -13,6 +13,8 @@ import platform
 import time
 
 import numpy as np
+from taichi_gem.cell import contacts
+from taichi_gem.cell import solver as cell_solver
 
 
 def baseline_increment(cells, dE):
@@ -20,19 +22,21 @@ def baseline_increment(cells, dE):
     import scipy.sparse.linalg as spla
 
     from taichi_gem.cell import solver
+
+    from taichi_gem.cell import contacts
     from taichi_gem.cell.assemble import cell_kt
 
     newton = 0
     one = np.ones(1, bool)
     for b in cells:
         st = b.settings
-        solver.set_step(b, dE, one)
+        contacts.set_step(b, dE, one)
         for it in range(st.max_newton):
-            solver.update_contacts(b, one)
-            rmax, fs, _ = solver.residual_stats(b, one)
+            contacts.update_contacts(b, one)
+            rmax, fs, _ = contacts.residual_stats(b, one)
             if rmax[0] <= st.tol_eq * fs[0] + b.force_noise[0]:
                 break
-            solver.prepare_operators(b, one)
+            contacts.prepare_operators(b, one)
             K = cell_kt(b, 0)
             x = spla.spsolve(K.tocsc(), b.res.to_numpy().astype(np.float64).ravel())
             x = x.reshape(-1, 3)
@@ -41,7 +45,7 @@ def baseline_increment(cells, dE):
             newton += 1
         else:
             raise RuntimeError("baseline cell did not converge")
-        solver.compute_stress(b, one)
+        contacts.compute_stress(b, one)
     return newton
 
 
@@ -74,16 +78,16 @@ def main(argv=None):
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     # warm-up: compile every kernel once
     w = CellBatch([p], ContactParams(), st)
-    w.solve(np.zeros((2, 2)))
+    cell_solver.solve_step(w, np.zeros((2, 2)))
     w.commit()
-    w.solve(dE)
+    cell_solver.solve_step(w, dE)
     for nc in args.cells:
         b = CellBatch([p] * nc, ContactParams(), st)
-        rep0 = b.solve(np.zeros((2, 2)))
+        rep0 = cell_solver.solve_step(b, np.zeros((2, 2)))
         assert rep0.all_converged
         b.commit()
         t = time.perf_counter()
-        rep = b.solve(dE)
+        rep = cell_solver.solve_step(b, dE)
         tb = time.perf_counter() - t
         assert rep.all_converged, rep
         contacts = int(b.contact_counts()[:, 0].sum())
@@ -96,7 +100,7 @@ def main(argv=None):
             cells = []
             for _ in range(nc):
                 one = CellBatch([p], ContactParams(), st)
-                one.solve(np.zeros((2, 2)))
+                cell_solver.solve_step(one, np.zeros((2, 2)))
                 one.commit()
                 cells.append(one)
             t = time.perf_counter()

@@ -23,6 +23,8 @@ import argparse
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 
 def bicgstab_its(K, b, prec, rtol, maxit=2000):
@@ -98,7 +100,7 @@ def main():
     path = generate.default_packing_path() if args.packing == "200" else generate.reference_packing_path()
     pk = read_packing(path)
     b = CellBatch([pk], ContactParams(kn=50.0, kt=35.0, phi_deg=25.0), SolverSettings(tol_eq=1e-8))
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     systems = []
     real_bicg, real_pcg = so.bicgstab, so.pcg
@@ -111,8 +113,8 @@ def main():
 
     so.bicgstab, so.pcg = capture(real_bicg, "bicgstab"), capture(real_pcg, "pcg")
     try:
-        assert b.solve(np.array([[0.0, 0.0], [0.0, -1e-4]])).all_converged
-        b.tangent()
+        assert cell_solver.solve_step(b, np.array([[0.0, 0.0], [0.0, -1e-4]])).all_converged
+        consistent_tangent(b)
     finally:
         so.bicgstab, so.pcg = real_bicg, real_pcg
     ms = (2, 3, 4, 6, 8) if args.packing == "200" else (4, 8, 12, 16)

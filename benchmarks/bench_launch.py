@@ -19,6 +19,7 @@ import platform
 import time
 
 import numpy as np
+from taichi_gem.cell import solver as cell_solver
 
 
 def _batch(pk, n, settings):
@@ -26,7 +27,7 @@ def _batch(pk, n, settings):
     from taichi_gem.cell.params import ContactParams
 
     b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0), settings)
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     return b
 
@@ -51,7 +52,7 @@ def _case(pk, n, dE, settings, repeat, tangent):
         for fast in (True, False):
             backend.FAST_LAUNCH = fast
             b = batches[fast]
-            t, rep = _timed(lambda: b.solve(dE))
+            t, rep = _timed(lambda: cell_solver.solve_step(b, dE))
             best[fast, "solve"] = min(best[fast, "solve"], t)
             out = [b.stress_voigt(), rep.iterations]
             if tangent:

@@ -24,6 +24,8 @@ import platform
 import time
 
 import numpy as np
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 
 def _one(pk, n, repeat):
@@ -32,13 +34,13 @@ def _one(pk, n, repeat):
 
     b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
                   SolverSettings(tol_eq=1e-8))
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     dE = np.array([[0.0, 0.0], [0.0, -1e-4]])
     best, rep = np.inf, None
     for _ in range(repeat):
         t0 = time.perf_counter()
-        rep = b.solve(dE)
+        rep = cell_solver.solve_step(b, dE)
         best = min(best, time.perf_counter() - t0)
         b.revert()
     its = int(np.max(rep.iterations))
@@ -58,7 +60,7 @@ def _forms(pk, n, repeat, fire_steps):
         backend.CELL_LOOPS = form == "cells"
         batches[form] = b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
                                       SolverSettings(tol_eq=1e-8))
-        assert b.solve(np.zeros((2, 2))).all_converged
+        assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
         b.commit()
     dE = np.array([[0.0, 0.0], [0.0, -1e-4]])
     r = b.r.to_numpy()
@@ -69,9 +71,9 @@ def _forms(pk, n, repeat, fire_steps):
         for form, b in batches.items():
             backend.CELL_LOOPS = form == "cells"
             t0 = time.perf_counter()
-            assert b.solve(dE).all_converged
+            assert cell_solver.solve_step(b, dE).all_converged
             t1 = time.perf_counter()
-            C = b.tangent()
+            C = consistent_tangent(b)
             t2 = time.perf_counter()
             got = [b.stress_voigt().copy(), C.copy()]
             b.revert()

@@ -19,6 +19,7 @@ import sys
 import time
 
 import numpy as np
+from taichi_gem.cell import solver as cell_solver
 
 
 def _increment(pk, n, serial):
@@ -28,12 +29,12 @@ def _increment(pk, n, serial):
     b = CellBatch([pk] * n, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
                   SolverSettings(tol_eq=1e-8))
     b.serial = serial
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     dE = np.array([[0.0, 0.0], [0.0, -1e-4]])
 
     def run():
-        rep = b.solve(dE)
+        rep = cell_solver.solve_step(b, dE)
         assert rep.all_converged
         S = b.stress().copy()
         b.revert()
@@ -57,7 +58,7 @@ def _path(n_steps, serial):
         b.serial = serial
         b.bond_initial_contacts()
         for _ in range(n_steps):
-            assert b.solve(dE).all_converged
+            assert cell_solver.solve_step(b, dE).all_converged
             b.commit()
         return b.stress().copy()
 

@@ -27,6 +27,8 @@ import platform
 import time
 
 import numpy as np
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 
 def _time(fn, repeat):
@@ -60,13 +62,13 @@ def main(argv=None):
 
     def ready(n, **kw):
         b = CellBatch([pk] * n, law, st, **kw)
-        assert b.solve(np.zeros((2, 2))).all_converged
+        assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
         b.commit()
         return b
 
     def step(b, strain):
         def go():
-            rep = b.solve(strain)
+            rep = cell_solver.solve_step(b, strain)
             S = b.stress().copy()
             b.revert()
             return rep, S
@@ -91,9 +93,9 @@ def main(argv=None):
                  f"{int(np.asarray(r_mask.iterations)[1:].max())}"))
 
     def solve_and_tangent():
-        b_off.solve(dE)
+        cell_solver.solve_step(b_off, dE)
         t0 = time.perf_counter()
-        b_off.tangent()
+        consistent_tangent(b_off)
         tt = time.perf_counter() - t0
         b_off.revert()
         return tt
@@ -108,7 +110,7 @@ def main(argv=None):
         def go():
             b_off.settings = replace(st, compact_fraction=frac)
             b_off.cell_path[0] = [0.25, 0.5, 0.75, 1.0]
-            rep = b_off.solve(one)
+            rep = cell_solver.solve_step(b_off, one)
             S = b_off.stress().copy()
             b_off.revert()
             b_off.settings = st

@@ -23,6 +23,8 @@ import sys
 import time
 
 import numpy as np
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 
 def child(arch, cells):
@@ -40,11 +42,11 @@ def child(arch, cells):
     rows, stress = [], {}
     for n in cells:
         b = CellBatch([pk] * n, law, SolverSettings(tol_eq=1e-8))
-        rep = b.solve(np.zeros((2, 2)))  # warm-up: compiles, equilibrates
+        rep = cell_solver.solve_step(b, np.zeros((2, 2)))  # warm-up: compiles, equilibrates
         ok = bool(rep.all_converged)
         b.commit()
         t0 = time.perf_counter()
-        rep = b.solve(dE)
+        rep = cell_solver.solve_step(b, dE)
         wall = time.perf_counter() - t0
         ok = ok and bool(rep.all_converged)
         rows.append({"cells": n, "wall_s": wall, "us_per_disk": 1e6 * wall / (n * pk.n),
@@ -55,10 +57,10 @@ def child(arch, cells):
                    SolverSettings(tol_eq=1e-10))
     hb.bond_initial_contacts()
     for _ in range(3):
-        assert hb.solve(np.array([[2e-4, 1e-4], [1e-4, -1e-4]])).all_converged
+        assert cell_solver.solve_step(hb, np.array([[2e-4, 1e-4], [1e-4, -1e-4]])).all_converged
         hb.commit()
     print(json.dumps({"arch": rt.resolved_arch, "rows": rows, "stress": stress,
-                      "hex_stress": hb.stress()[0].tolist(), "tangent": hb.tangent()[0].tolist()}))
+                      "hex_stress": hb.stress()[0].tolist(), "tangent": consistent_tangent(hb)[0].tolist()}))
 
 
 def main(argv=None):

@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from taichi_gem.cell import solver as cell_solver
 
 LAMBDAS_A = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 LAMBDAS_B = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -136,7 +137,7 @@ def _load_path(b, dirs, xi_targets, log, failed0=None, min_step=MIN_STEP,
                 break
             step = np.where(todo, np.minimum(h, target - xi), 0.0)
             dE = -step[:, None, None] * dirs  # compressive: xi < 0 (tension-positive)
-            rep = b.solve(dE, cells=todo)
+            rep = cell_solver.solve_step(b, dE, todo)
             conv = np.asarray(rep.converged, dtype=bool) & todo
             bad = todo & ~conv
             n_newton[todo] += np.asarray(rep.iterations)[todo]
@@ -199,7 +200,7 @@ def run(reduced: bool = False, arch: str = "cpu", log=print, progress=None) -> d
     t0 = time.perf_counter()
     b = CellBatch(packs + packs, ContactParams(kn=KN, kt=KT, phi_deg=PHI),
                   SolverSettings(tol_eq=1e-6))
-    rep = b.solve(np.zeros((2, 2)))
+    rep = cell_solver.solve_step(b, np.zeros((2, 2)))
     init_failed = ~np.asarray(rep.converged, dtype=bool)
     if init_failed.any():
         log(f"initial equilibrium failed for cells {np.flatnonzero(init_failed).tolist()}"

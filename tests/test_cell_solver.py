@@ -11,6 +11,9 @@ from conftest import tol
 from taichi_gem.cell.assemble import cell_ks, direct_increment
 from taichi_gem.packing.disks import Packing, hexagonal_packing
 from taichi_gem.cell.params import ContactParams, SolverSettings
+from taichi_gem.cell import contacts
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 U11 = np.array([[1.0, 0.0], [0.0, 0.0]])
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
@@ -27,7 +30,7 @@ def batch_of(packings, params=ContactParams(), settings=TIGHT, **kw):
 
 def equilibrated(packings, params=ContactParams(), settings=TIGHT, **kw):
     b = batch_of(packings, params, settings, **kw)
-    rep = b.solve(np.zeros((2, 2)))
+    rep = cell_solver.solve_step(b, np.zeros((2, 2)))
     assert rep.all_converged, f"initial equilibrium failed: {rep}"
     b.commit()
     return b
@@ -37,10 +40,10 @@ def fd_tangent(b, h=1e-6, cell=0):
     """Central finite differences of Sigma (Voigt) for the three unit strains."""
     C = np.zeros((3, 3))
     for a, U in enumerate(UNITS):
-        b.solve(h * U)
+        cell_solver.solve_step(b, h * U)
         sp = b.stress_voigt()[cell]
         b.revert()
-        b.solve(-h * U)
+        cell_solver.solve_step(b, -h * U)
         sm = b.stress_voigt()[cell]
         b.revert()
         C[:, a] = (sp - sm) / (2 * h)
@@ -54,7 +57,7 @@ def test_bonded_hexagonal_tangent_is_the_closed_form(ti_runtime, nx, ny, kn, kt)
                  ContactParams(kn=kn, kt=kt, phi_deg=25, cn=1.0, ct=1.0))
     b.bond_initial_contacts()
     assert b.contact_counts()[0, 0] == 3 * nx * ny, "every disk has six bonded contacts"
-    C = b.tangent()[0]
+    C = consistent_tangent(b)[0]
     lam = math.sqrt(3) / 4 * (kn - kt)
     mu = math.sqrt(3) / 4 * (kn + kt)
     Cex = np.array([[lam + 2 * mu, lam, 0], [lam, lam + 2 * mu, 0], [0, 0, mu]])
@@ -68,10 +71,10 @@ def test_pcg_increment_equals_direct_solve(ti_runtime):
     from taichi_gem.cell.krylov import StiffnessOperator, pcg
 
     b = batch_of([jammed_hex(6, 6, seed=3)])
-    solver.set_step(b, 1e-4 * U11 + 2e-4 * U12, np.ones(1, bool))
-    solver.update_contacts(b, np.ones(1, bool))
+    contacts.set_step(b, 1e-4 * U11 + 2e-4 * U12, np.ones(1, bool))
+    contacts.update_contacts(b, np.ones(1, bool))
     st = b.settings
-    solver.prepare_operators(b, np.ones(1, bool))
+    contacts.prepare_operators(b, np.ones(1, bool))
     rhs = b.res.to_numpy().astype(np.float64)
     kr = pcg(b, StiffnessOperator(b, "KS", st.reg), b.res, b.work["x"], np.ones(1, bool),
              1e-13, 5000)
@@ -105,18 +108,18 @@ def test_the_two_bicgstab_forms_give_the_same_bits(ti_runtime, monkeypatch):
         monkeypatch.setattr(backend, "CELL_LOOPS", form == "cells")
         b = equilibrated(cells, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0))
         mask = np.array([True, False, True])
-        solver.set_step(b, 1e-4 * U11 + 2e-4 * U12, mask)
-        solver.update_contacts(b, mask)
-        solver.prepare_operators(b, mask)
+        contacts.set_step(b, 1e-4 * U11 + 2e-4 * U12, mask)
+        contacts.update_contacts(b, mask)
+        contacts.prepare_operators(b, mask)
         op = krylov.StiffnessOperator(b, "KT", b.settings.reg)
         runs = []
         for maxit in (3, 500):
             kr = krylov.bicgstab(b, op, b.res, b.work["x"], mask, 1e-12, maxit)
             runs.append((kr.iterations, kr.relres, kr.converged, b.work["x"].to_numpy()))
-        solver.set_step(b, np.zeros((2, 2)), np.ones(3, bool))
-        rep = b.solve(-1e-3 * U22 + 1e-3 * U12)
+        contacts.set_step(b, np.zeros((2, 2)), np.ones(3, bool))
+        rep = cell_solver.solve_step(b, -1e-3 * U22 + 1e-3 * U12)
         out[form] = runs, (rep.iterations, rep.krylov_iterations, b.stress_voigt(),
-                           b.contact_counts(), b.tangent())
+                           b.contact_counts(), consistent_tangent(b))
     short, full = out["disks"][0]
     assert not short[2].any() and full[2][2] and full[1][2] <= 1e-12, full
     assert np.all(short[0][mask] == 3) and np.all(short[0][~mask] == 0), short[0]
@@ -129,7 +132,7 @@ def test_tangent_matches_finite_differences_on_a_prestressed_cell(ti_runtime):
     b = equilibrated([jammed_hex(6, 6, seed=1)])
     S = b.stress_voigt()[0]
     assert -S[0] > 0.5, f"cell must be prestressed, S = {S}"
-    C = b.tangent()[0]
+    C = consistent_tangent(b)[0]
     Cfd = fd_tangent(b)
     err = np.abs(C - Cfd).max() / np.abs(Cfd).max()
     assert err < tol(1e-6, 1e-3), f"C {C}\nFD {Cfd}\nrel err {err:.2e}"
@@ -142,9 +145,9 @@ def test_tangent_matches_finite_differences_on_a_prestressed_cell(ti_runtime):
 def test_tangent_after_a_loaded_step_matches_finite_differences(ti_runtime):
     """At a converged trial with tangential history the Jacobian is non-symmetric."""
     b = equilibrated([jammed_hex(6, 6, seed=2)], ContactParams(phi_deg=89.0))
-    b.solve(2e-4 * U12 - 1e-4 * U11)
+    cell_solver.solve_step(b, 2e-4 * U12 - 1e-4 * U11)
     b.commit()
-    C = b.tangent()[0]
+    C = consistent_tangent(b)[0]
     Cfd = fd_tangent(b)
     err = np.abs(C - Cfd).max() / np.abs(Cfd).max()
     assert err < tol(1e-6, 1e-3), f"C {C}\nFD {Cfd}\nrel err {err:.2e}"
@@ -165,12 +168,12 @@ def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
     for starve in (False, True):
         b = equilibrated([read_packing(default_packing_path()), jammed_hex(8, 6, seed=8)],
                          ContactParams(kn=50.0, kt=35.0, phi_deg=25.0))
-        rep = b.solve(-1e-3 * U22 + 1e-3 * U12)
+        rep = cell_solver.solve_step(b, -1e-3 * U22 + 1e-3 * U12)
         assert rep.all_converged and b.contact_counts()[0, 1] > 0, "no sliding contact"
         if starve:
             # 20 iterations for the tangent, and the LU on (settings.tangent_lu)
             b.settings = replace(b.settings, max_krylov=1, tangent_lu=True)
-        Cs.append(b.tangent())
+        Cs.append(consistent_tangent(b))
         assert (b.err_np & ERR_KRYLOV).max() == 0 and np.all(b.tangent_relres <= 1e-12), \
             f"starved={starve}: relres {b.tangent_relres}"
         assert np.all(b.tangent_direct == starve), f"direct solves: {b.tangent_direct}"
@@ -182,7 +185,7 @@ def test_contacts_and_stress_match_a_brute_force_search(ti_runtime):
     """Frictionless: N = kn * overlap from positions alone; Sigma (34) and (40) recomputed."""
     kn = 50.0
     b = equilibrated([jammed_hex(6, 6, seed=4)], ContactParams(kn=kn, phi_deg=0.0))
-    b.solve(-3e-4 * U22)
+    cell_solver.solve_step(b, -3e-4 * U22)
     x = b.positions()
     H = (np.eye(2) - 3e-4 * U22) @ b.H0_np[0]
     ref = brute_force_contacts(x, b.r_np, H, kn)
@@ -206,7 +209,7 @@ def test_contacts_and_stress_match_a_brute_force_search(ti_runtime):
 def test_equilibrium_and_symmetry_at_every_converged_step(ti_runtime):
     b = equilibrated([jammed_hex(6, 6, seed=5)])
     for k in range(5):
-        rep = b.solve(-2e-4 * U22 + 1e-4 * U12)
+        rep = cell_solver.solve_step(b, -2e-4 * U22 + 1e-4 * U12)
         assert rep.all_converged, f"step {k}: {rep}"
         res = np.linalg.norm(b.res.to_numpy(), axis=1).max()
         con = b.contacts(0)
@@ -234,17 +237,17 @@ def test_a_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
               ContactParams(), ContactParams(phi_deg=40.0)]
     dE = -3e-4 * U22 + 2e-4 * U12
     alone = equilibrated([a])
-    alone.solve(dE)
+    cell_solver.solve_step(alone, dE)
     mixed = equilibrated([others[0], a, others[1], others[2]],
                          [params[1], params[0], params[2], params[3]])
     steps = np.zeros((4, 2, 2))
     steps[:] = 5e-4 * U11  # different loads for the other cells
     steps[1] = dE
-    mixed.solve(steps)
+    cell_solver.solve_step(mixed, steps)
     assert np.array_equal(alone.stress()[0], mixed.stress()[1]), "stress depends on the batch"
     sl = mixed.cell_slice(1)
     assert np.array_equal(alone.du.to_numpy(), mixed.du.to_numpy()[sl]), "du depends on the batch"
-    assert np.array_equal(alone.tangent()[0], mixed.tangent()[1]), "tangent depends on the batch"
+    assert np.array_equal(consistent_tangent(alone)[0], consistent_tangent(mixed)[1]), "tangent depends on the batch"
 
 
 @pytest.mark.parametrize("serial", [True, False])
@@ -294,12 +297,12 @@ def test_serial_and_parallel_loops_give_the_same_bits(ti_runtime):
         b.bond_initial_contacts(cells=np.array([False, True, False]))
         out, rebuilds = [], 0
         for dE in steps:
-            rep = b.solve(dE)
+            rep = cell_solver.solve_step(b, dE)
             rebuilds += rep.rebuilds
             out += [b.stress().copy(), b.du.to_numpy(), b.contact_counts(), rep.iterations,
                     rep.krylov_iterations, rep.converged]
             b.commit()
-        out.append(b.tangent())
+        out.append(consistent_tangent(b))
         runs.append((out, rebuilds))
     (ser, rb), (par, _) = runs
     counts = ser[2::6]
@@ -313,7 +316,7 @@ def test_same_inputs_same_outputs(ti_runtime):
     out = []
     for _ in range(2):
         b = equilibrated([jammed_hex(6, 6, seed=9)])
-        b.solve(-5e-4 * U22)
+        cell_solver.solve_step(b, -5e-4 * U22)
         out.append((b.stress().copy(), b.du.to_numpy().copy()))
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
 
@@ -335,7 +338,7 @@ def test_sliding_contacts_carry_exactly_tan_phi_times_N(ti_runtime):
     b = equilibrated([jammed_hex(6, 6, seed=11)], ContactParams(phi_deg=phi))
     slid = 0
     for k in range(6):  # well before the lattice's frictional limit
-        rep = b.solve(3e-4 * U12)
+        rep = cell_solver.solve_step(b, 3e-4 * U12)
         assert rep.all_converged, f"shear step {k}: {rep}"
         con = b.contacts(0)
         s = con["status"] == 2
@@ -355,7 +358,7 @@ def test_bonds_break_at_their_strength_and_record_the_mode(ti_runtime, mode, dE,
     b.bond_initial_contacts()
     limit_n, limit_t = cn * 1.0, ct * 1.0  # c * 2 r_min * t with r = 0.5 mm, t = 1 mm
     for k in range(40):
-        rep = b.solve(dE)
+        rep = cell_solver.solve_step(b, dE)
         assert rep.all_converged, f"{mode} step {k}: {rep}"
         con = b.contacts(0)
         held = con["bond"] == 1
@@ -379,14 +382,14 @@ def test_rattler_is_handled(ti_runtime):
     x = np.vstack([p.x, p.x[0] + np.array([0.5, 0.2887])])
     r = np.append(p.r, 0.05)
     b = equilibrated([Packing(x, r, p.cell)])
-    rep = b.solve(-1e-3 * U22)
+    rep = cell_solver.solve_step(b, -1e-3 * U22)
     assert rep.all_converged and np.all(np.isfinite(b.du.to_numpy()))
     assert np.abs(b.du.to_numpy()[-1]).max() < 1e-3, "the rattler was flung away"
 
 
 def test_cell_losing_all_contacts_in_extension(ti_runtime):
     b = equilibrated([jammed_hex(6, 6, seed=13)])
-    rep = b.solve(0.05 * (U11 + U22))
+    rep = cell_solver.solve_step(b, 0.05 * (U11 + U22))
     assert rep.all_converged, rep
     assert b.contact_counts()[0, 0] == 0 and np.all(b.stress() == 0.0)
 
@@ -396,7 +399,7 @@ def test_cell_losing_all_contacts_in_extension(ti_runtime):
 def test_extreme_contact_parameters_converge(ti_runtime, params):
     b = equilibrated([jammed_hex(6, 6, seed=14)], params)
     for k in range(3):
-        rep = b.solve(-5e-4 * U22 + 5e-4 * U12)
+        rep = cell_solver.solve_step(b, -5e-4 * U22 + 5e-4 * U12)
         assert rep.all_converged, f"{params}: step {k}: {rep}"
         assert np.all(np.isfinite(b.stress()))
         b.commit()
@@ -404,7 +407,7 @@ def test_extreme_contact_parameters_converge(ti_runtime, params):
 
 def test_one_huge_step_ends_converged_or_reports(ti_runtime):
     b = equilibrated([jammed_hex(6, 6, seed=15)])
-    rep = b.solve(-0.02 * U22 + 0.02 * U12)
+    rep = cell_solver.solve_step(b, -0.02 * U22 + 0.02 * U12)
     assert np.all(np.isfinite(b.stress())), "NaN stress"
     if not rep.all_converged:
         # reported as failed, with the reason, and not a cell that tol_stall accepts
@@ -428,7 +431,7 @@ def test_bad_inputs_are_refused(ti_runtime):
         ContactParams(phi_deg=90.0)
     b = batch_of([jammed_hex(4, 4)])
     with pytest.raises(ValueError, match="symmetric"):
-        b.solve(np.array([[0.0, 1e-3], [0.0, 0.0]]))
+        cell_solver.solve_step(b, np.array([[0.0, 1e-3], [0.0, 0.0]]))
 
 
 def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runtime):
@@ -437,9 +440,9 @@ def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runt
 
     b = equilibrated([jammed_hex(6, 6, seed=11)], ContactParams(phi_deg=5.0))
     for _ in range(2):
-        assert b.solve(1e-3 * U12).all_converged
+        assert cell_solver.solve_step(b, 1e-3 * U12).all_converged
         b.commit()
-    rep = b.solve(1e-3 * U12)
+    rep = cell_solver.solve_step(b, 1e-3 * U12)
     assert rep.all_converged
     con = b.contacts(0)
     assert (con["status"] == 2).sum() >= 5, "need sliding contacts"
@@ -449,12 +452,12 @@ def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runt
 
     def residual(du):
         b.du.from_numpy(du)
-        solver.update_contacts(b, m)
+        contacts.update_contacts(b, m)
         return b.res.to_numpy().astype(np.float64)
 
     fd = (residual(du0 + v) - residual(du0 - v)) / 2.0
     residual(du0)
-    solver.prepare_operators(b, m, slip_reg=0.0)
+    contacts.prepare_operators(b, m, slip_reg=0.0)
     b.work["p"].from_numpy(v)
     b.set_active(m.astype(np.int32))
     StiffnessOperator(b, "KT", 0.0).apply(b.work["p"], b.work["q"])
@@ -469,18 +472,18 @@ def test_checkpoint_restores_a_run_bitwise(ti_runtime):
     ref = batch_of([p], prm)
     ref.bond_initial_contacts()
     for dE in path:
-        assert ref.solve(dE).all_converged
+        assert cell_solver.solve_step(ref, dE).all_converged
         ref.commit()
     b1 = batch_of([p], prm)
     b1.bond_initial_contacts()
     for dE in path[:2]:
-        b1.solve(dE)
+        cell_solver.solve_step(b1, dE)
         b1.commit()
     state = {k: np.array(v, copy=True) for k, v in b1.state_dict().items()}
     b2 = batch_of([p], prm)  # a fresh process would rebuild the batch like this
     b2.load_state(state)
     for dE in path[2:]:
-        assert b2.solve(dE).all_converged
+        assert cell_solver.solve_step(b2, dE).all_converged
         b2.commit()
     assert np.array_equal(ref.stress(), b2.stress()), "resumed stress differs"
     assert np.array_equal(ref.s.to_numpy(), b2.s.to_numpy()), "resumed positions differ"
@@ -491,7 +494,7 @@ def test_commit_and_revert_act_per_cell(ti_runtime):
     a, c = jammed_hex(6, 6, seed=17), jammed_hex(6, 6, seed=18)
     b = equilibrated([a, c])
     S0 = b.stress().copy()
-    b.solve(-5e-4 * U22)
+    cell_solver.solve_step(b, -5e-4 * U22)
     S1 = b.stress().copy()
     b.commit(cells=[0])
     b.revert(cells=[1])
@@ -573,14 +576,14 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime, monkey
                                (True, [pk], 0), (True, [jammed_hex(4, 4, seed=3), pk], 1)):
         monkeypatch.setattr(backend, "CELL_LOOPS", per_cell)
         b = equilibrated(packs, ContactParams(50, 35, 25), SolverSettings())
-        solver.set_step(b, np.zeros((2, 2)), np.ones(b.C, bool))
+        contacts.set_step(b, np.zeros((2, 2)), np.ones(b.C, bool))
         sl = _shaken(b, c, 0.002, seed=7)
         cells = np.zeros(b.C, bool)
         cells[c] = True
-        solver.update_contacts(b, cells)
-        before, _ = solver._ratios(b, cells)
+        contacts.update_contacts(b, cells)
+        before, _ = contacts.residual_ratios(b, cells)
         steps = relax(b, cells, 1e-3, 3000)
-        after, bad = solver._ratios(b, cells)
+        after, bad = contacts.residual_ratios(b, cells)
         assert before[c] > 0.1 and not bad[c], f"shaken residual ratio {before[c]}"
         assert after[c] <= 1e-3 and steps[c] < 3000, (
             f"relaxation left ratio {after[c]:.3g} after {steps[c]} steps")
@@ -602,11 +605,11 @@ def test_stalled_cell_within_tol_stall_is_accepted_and_flagged(ti_runtime):
         st = SolverSettings(max_newton=1, max_relax=0, tol_stall=tol_stall)
         b = equilibrated([pk], ContactParams(50, 35, 25), SolverSettings())
         b.settings = st
-        rep = b.solve(np.diag([0.0, -2e-3]))
+        rep = cell_solver.solve_step(b, np.diag([0.0, -2e-3]))
         assert rep.converged[0] == ok and rep.residual[0] > st.tol_eq, rep
         assert bool(rep.error[0] & ERR_LOOSE) == ok
         assert bool(rep.error[0] & ERR_NOT_CONVERGED) != ok
         b.revert()
     b.settings = SolverSettings()
-    rep = b.solve(np.diag([0.0, -2e-3]))
+    rep = cell_solver.solve_step(b, np.diag([0.0, -2e-3]))
     assert rep.converged[0] and rep.error[0] == 0, rep.error

@@ -309,32 +309,33 @@ def test_macro_floors_follow_the_cells_precision():
     assert "uatol" not in plain and "atol" not in plain
 
 
-def test_a_failed_cell_tangent_falls_back_to_its_committed_one(ti_runtime):
+def test_a_failed_cell_tangent_falls_back_to_its_committed_one(ti_runtime, monkeypatch):
     """A cell whose condensation solve fails (here: made to return NaN) gets its
     committed tangent for that trial, the other cells their fresh one; the stress is
     untouched; before any commit there is nothing to fall back on and the trial fails."""
+    from taichi_gem.coupling import fe2
     from taichi_gem.macro import MaterialFailure
 
     mat = cells(jammed_hex(4, 4, seed=3), 2)
     E = np.array([[-1e-4, -2e-4, 5e-5], [-2e-4, -1e-4, 0.0]])
-    fresh = mat.batch.tangent
+    fresh = fe2.consistent_tangent
 
-    def broken():
-        t = fresh()
+    def broken(b, *args):
+        t = fresh(b, *args)
         t[1] = np.nan
         return t
 
-    mat.batch.tangent = broken
+    monkeypatch.setattr(fe2, "consistent_tangent", broken)
     with pytest.raises(MaterialFailure, match="non-finite"):
         mat.trial(E)  # nothing committed yet
     mat.revert()
-    mat.batch.tangent = fresh
+    monkeypatch.setattr(fe2, "consistent_tangent", fresh)
     _, t1 = mat.trial(E)
     mat.commit()
     assert np.array_equal(mat.committed_tangent, t1)
     _, t_ok = mat.trial(2 * E)
     mat.revert()
-    mat.batch.tangent = broken
+    monkeypatch.setattr(fe2, "consistent_tangent", broken)
     s2, t2 = mat.trial(2 * E)
     # cell 0's fresh tangent: the re-solve starts from the predictor of the first solve at
     # 2 E, so it is the same tangent to the solves' tolerance, not to the bit

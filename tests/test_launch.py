@@ -9,6 +9,8 @@ import taichi as ti
 
 from taichi_gem.runtime import backend
 import launch_kernels as lk
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 
 @pytest.fixture
@@ -135,10 +137,10 @@ def test_a_sub_stepped_batch_gives_the_same_bits(ti_runtime, monkeypatch):
     for fast in (True, False):
         monkeypatch.setattr(backend, "FAST_LAUNCH", fast)
         b = CellBatch(cells, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0), settings)
-        assert b.solve(np.zeros((2, 2))).all_converged
+        assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
         b.commit()
-        rep = b.solve(2e-2 * np.array([[1.0, 0.8], [0.8, -2.0]]))
-        got = [b.stress_voigt(), rep.iterations, rep.converged, rep.substeps, b.tangent()]
+        rep = cell_solver.solve_step(b, 2e-2 * np.array([[1.0, 0.8], [0.8, -2.0]]))
+        got = [b.stress_voigt(), rep.iterations, rep.converged, rep.substeps, consistent_tangent(b)]
         b.revert()
         du = b.du.to_numpy()
         du += 0.02 * b.r.to_numpy()[:, None] * np.random.default_rng(4).uniform(-1, 1, du.shape)

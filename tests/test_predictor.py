@@ -8,6 +8,9 @@ import pytest
 
 from conftest import PRECISION, tol
 from taichi_gem.cell.params import ContactParams
+from taichi_gem.cell import contacts
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 F64 = pytest.mark.skipif(PRECISION != "float64", reason="iteration counts and start "
                          "residuals are float64 properties (float32's floor is 100 eps kn L)")
@@ -27,9 +30,9 @@ def loaded(steps=2, tangent=True):
     predictor's X) unless ``tangent`` is False."""
     b = cell()
     for _ in range(steps):
-        assert b.solve(STEP).all_converged
+        assert cell_solver.solve_step(b, STEP).all_converged
         if tangent:
-            b.tangent()
+            consistent_tangent(b)
         b.commit()
     return b
 
@@ -38,16 +41,17 @@ def loaded(steps=2, tangent=True):
 def test_the_predicted_start_saves_newton_iterations_and_reaches_the_same_state(
         ti_runtime, monkeypatch):
     from taichi_gem.cell import solver
+    from taichi_gem.cell import tangent as cell_tangent
 
     b = loaded()
     state = b.state_dict()
-    rep = b.solve(0.2 * STEP)
+    rep = cell_solver.solve_step(b, 0.2 * STEP)
     assert rep.all_converged and rep.predicted[0]
     with_pred, s_pred = int(rep.iterations[0]), b.stress_voigt()
     b.revert()
     b.load_state(state)
     monkeypatch.setattr(solver, "predictor_of", lambda *a: None)
-    rep = b.solve(0.2 * STEP)
+    rep = cell_solver.solve_step(b, 0.2 * STEP)
     assert rep.all_converged
     without, s_plain = int(rep.iterations[0]), b.stress_voigt()
     assert with_pred <= 0.6 * without, (with_pred, without)
@@ -62,6 +66,7 @@ def test_the_predicted_start_residual_is_a_small_part_of_the_affine_one(ti_runti
     per cent of the affine start's (X is the derivative at the last trial state, solved
     to tangent_rtol: first order in dE with a small constant), at every step size."""
     from taichi_gem.cell import solver
+    from taichi_gem.cell import tangent as cell_tangent
 
     b = loaded()
     state = b.state_dict()
@@ -71,7 +76,7 @@ def test_the_predicted_start_residual_is_a_small_part_of_the_affine_one(ti_runti
             monkeypatch.setattr(solver, "predictor_of", lambda *a: None)
         for h in (1e-4, 1e-6):
             b.load_state(state)
-            b.solve(h / 5e-4 * STEP)
+            cell_solver.solve_step(b, h / 5e-4 * STEP)
             start[pred, h] = b.last_history[0][0][0]  # residual ratio at the start
             b.revert()
     for h in (1e-4, 1e-6):
@@ -82,13 +87,14 @@ def test_the_warm_tangent_equals_the_cold_one(ti_runtime, monkeypatch):
     """The condensation solves started from the last tangent's solution give the tangent
     the cold ones give, to the solves' tolerance (tangent_rtol 1e-6: C to ~2e-7)."""
     from taichi_gem.cell import solver
+    from taichi_gem.cell import tangent as cell_tangent
 
     b = loaded()
-    b.solve(STEP)
-    warm = b.tangent()
-    monkeypatch.setattr(solver, "_warm_start", lambda b, op, rhs, w, a: (None, np.ones(b.C)))
-    cold = b.tangent()
-    # float32: the solves stop at 1000 eps (solver.TANGENT_RTOL_EPS), C to ~1e-3
+    cell_solver.solve_step(b, STEP)
+    warm = consistent_tangent(b)
+    monkeypatch.setattr(cell_tangent, "warm_start", lambda b, op, rhs, w, a: (None, np.ones(b.C)))
+    cold = consistent_tangent(b)
+    # float32: the solves stop at 1000 eps (cell_tangent.TANGENT_RTOL_EPS), C to ~1e-3
     assert np.abs(warm - cold).max() <= tol(2e-6, 1e-3) * np.abs(cold).max(), (warm, cold)
 
 
@@ -99,10 +105,10 @@ def test_a_checkpoint_carries_the_predictor(ti_runtime):
     b = cell()
     b.load_state(a.state_dict())
     assert b.sens_ok.all()
-    ra, rb = a.solve(STEP), b.solve(STEP)
+    ra, rb = cell_solver.solve_step(a, STEP), cell_solver.solve_step(b, STEP)
     assert np.array_equal(ra.iterations, rb.iterations)
     assert np.array_equal(a.stress_voigt(), b.stress_voigt())
-    assert np.array_equal(a.tangent(), b.tangent())
+    assert np.array_equal(consistent_tangent(a), consistent_tangent(b))
 
 
 @F64
@@ -111,12 +117,13 @@ def test_a_cycling_cell_is_relaxed_at_its_second_escape(ti_runtime, monkeypatch)
     (rejected steps, escapes); relaxed after its second escape it converges in half the
     Newton iterations of the 25-iteration window alone."""
     from taichi_gem.cell import solver
+    from taichi_gem.cell import tangent as cell_tangent
 
     its = {}
     for rule, escapes in (("cycle", solver.CYCLE_ESCAPES), ("window", 10**9)):
         monkeypatch.setattr(solver, "CYCLE_ESCAPES", escapes)
         b = loaded(3, tangent=False)  # no predictor: the affine start
-        rep = b.solve(STEP)
+        rep = cell_solver.solve_step(b, STEP)
         assert rep.all_converged and rep.relaxation_steps[0] > 0, (rule, rep)
         its[rule] = int(rep.iterations[0])
     assert its["cycle"] <= 0.6 * its["window"], its
@@ -132,11 +139,11 @@ def test_a_bonded_cell_starts_from_its_plain_start(ti_runtime):
     b = CellBatch([jammed_hex(6, 6, seed=3)] * 2, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0,
                                                                 cn=0.1, ct=0.1))
     b.bond_initial_contacts(zero_at_bonding=True)
-    assert b.solve(1e-4 * STEP).all_converged
-    b.tangent()
+    assert cell_solver.solve_step(b, 1e-4 * STEP).all_converged
+    consistent_tangent(b)
     b.commit()
     assert b.sens_ok.all()
-    rep = b.solve(1e-4 * STEP)
+    rep = cell_solver.solve_step(b, 1e-4 * STEP)
     assert rep.all_converged and not rep.predicted.any()
 
 
@@ -157,11 +164,11 @@ def test_a_predicted_cell_is_the_same_alone_or_in_a_batch(ti_runtime):
         steps = np.array([STEP * (1.0 + 0.5 * k) for k in range(len(packings))])
         steps[c] = STEP
         for _ in range(2):
-            assert b.solve(steps).all_converged
-            b.tangent()
+            assert cell_solver.solve_step(b, steps).all_converged
+            consistent_tangent(b)
             b.commit()
-        rep = b.solve(steps)
+        rep = cell_solver.solve_step(b, steps)
         assert rep.all_converged and rep.predicted[c]
-        out.append((rep.iterations[c], b.stress_voigt()[c], b.tangent()[c]))
+        out.append((rep.iterations[c], b.stress_voigt()[c], consistent_tangent(b)[c]))
     (i1, s1, t1), (i3, s3, t3) = out
     assert i1 == i3 and np.array_equal(s1, s3) and np.array_equal(t1, t3), (out,)

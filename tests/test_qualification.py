@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import ARCH
+from taichi_gem.cell import solver as cell_solver
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -102,7 +103,7 @@ def test_loading_resumes_bitwise_from_its_progress_file(ti_runtime, tmp_path):
     def batch():
         b = CellBatch([pk, pk], ContactParams(kn=50.0, kt=35.0, phi_deg=25.0),
                       SolverSettings(tol_eq=1e-6))
-        assert all(b.solve(np.zeros((2, 2))).converged)
+        assert all(cell_solver.solve_step(b, np.zeros((2, 2))).converged)
         b.commit()
         return b
 

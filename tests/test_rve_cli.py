@@ -11,6 +11,7 @@ import pytest
 from taichi_gem.cli.main import main
 from taichi_gem.packing.disks import hexagonal_packing, write_packing
 from taichi_gem.cell.rve import COLUMNS
+from taichi_gem.cell import solver as cell_solver
 
 SHIPPED = None
 
@@ -131,7 +132,7 @@ def test_isotropic_compression_keeps_the_assembly_and_reaches_the_pressure(ti_ru
     np.testing.assert_allclose(out.cell, pk.cell * (1 + np.array(rep["strain"])), rtol=1e-12)
     assert np.all((out.x >= 0) & (out.x < out.cell)), "positions wrapped into the cell"
     b = CellBatch([out], law, SolverSettings())
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     S = b.stress()[0]
     assert np.abs(np.diag(S) + 0.3).max() <= 2e-3 * 0.3, S
     with pytest.raises(ValueError, match="pressure must be > 0"):

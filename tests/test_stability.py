@@ -16,6 +16,8 @@ import pytest
 from cells import jammed_hex
 from taichi_gem.packing.disks import Packing, hexagonal_packing, read_packing
 from taichi_gem.cell.params import ContactParams, SolverSettings
+from taichi_gem.cell import contacts
+from taichi_gem.cell import solver as cell_solver
 
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
 U12 = np.array([[0.0, 0.5], [0.5, 0.0]])
@@ -64,7 +66,7 @@ def test_near_singular_cell_collapses_by_restarts_and_reverts_bitwise(ti_runtime
     b = _batch([swollen], settings=restarting)
     before = b.state_dict()
     for dE in (np.zeros((2, 2)), -5e-4 * np.eye(2)):
-        rep = b.solve(dE)
+        rep = cell_solver.solve_step(b, dE)
         assert rep.all_converged and rep.restarts[0] >= 1, rep
         assert np.all(np.isfinite(b.stress()))
         S = b.stress()[0].copy()
@@ -75,17 +77,17 @@ def test_near_singular_cell_collapses_by_restarts_and_reverts_bitwise(ti_runtime
                 assert np.array_equal(np.asarray(v), np.asarray(after[k])), f"revert changed {k}"
     # the last solve again, beside the unswollen cell: the same stress, bit for bit
     pair = _batch([swollen, pk], settings=restarting)
-    rep = pair.solve(-5e-4 * np.eye(2))
+    rep = cell_solver.solve_step(pair, -5e-4 * np.eye(2))
     assert rep.all_converged
     assert np.array_equal(pair.stress()[0], S)
     # without restarts: a clean failure
     b0 = _batch([swollen], settings=SolverSettings(tol_eq=1e-8, max_restarts=0,
                                                    relax_mass_floor=0.0))
-    rep = b0.solve(np.zeros((2, 2)))
+    rep = cell_solver.solve_step(b0, np.zeros((2, 2)))
     assert not _converged_or_flagged(b0, rep, "swollen cell without restarts")
     # with FIRE's mass floor (the default) one relaxation finds the collapse, no restart
     b1 = _batch([swollen], settings=SolverSettings(tol_eq=1e-8, max_restarts=0))
-    rep = b1.solve(np.zeros((2, 2)))
+    rep = cell_solver.solve_step(b1, np.zeros((2, 2)))
     assert rep.all_converged and rep.relaxation_steps[0] > 0 and rep.residual[0] <= 1e-8, rep
 
 
@@ -223,17 +225,17 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     pk = jammed_hex(8, 8, seed=3)
     dE = -2e-3 * U22 + 2e-3 * U12
     ref = _batch([pk])
-    assert ref.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(ref, np.zeros((2, 2))).all_converged
     ref.commit()
     for d in substep_strains(dE, 2):
-        assert ref.solve(d).all_converged
+        assert cell_solver.solve_step(ref, d).all_converged
         ref.commit()
     b = _batch([pk, pk])
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     before = b.state_dict()
     b.cell_path[0] = [0.5, 1.0]
-    rep = b.solve(np.stack([dE, dE]))
+    rep = cell_solver.solve_step(b, np.stack([dE, dE]))
     assert rep.all_converged and list(rep.substeps) == [2, 1], rep.substeps
     scale = np.abs(ref.stress()[0]).max()
     # the same operations up to summation order: 1e-13 of the stress (measured 7e-15)
@@ -246,18 +248,18 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     for k, v in before.items():
         assert np.array_equal(np.asarray(v), np.asarray(after[k])), f"revert changed {k}"
     alone = _batch([pk])
-    assert alone.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(alone, np.zeros((2, 2))).all_converged
     alone.commit()
     alone.cell_path[0] = [0.5, 1.0]
-    assert alone.solve(dE).all_converged
+    assert cell_solver.solve_step(alone, dE).all_converged
     assert np.array_equal(alone.stress()[0], sub), "a sub-stepped cell depends on its batch"
     b.cell_path[0] = [0.5, 1.0]
-    assert b.solve(np.stack([dE, dE])).all_converged
+    assert cell_solver.solve_step(b, np.stack([dE, dE])).all_converged
     assert np.array_equal(b.stress()[0], sub) and np.array_equal(b.stress()[1], whole)
     # a zero step has nothing to cut: the cell is solved whole even at level 2
-    rep = b.solve(np.stack([np.zeros((2, 2)), dE]))
+    rep = cell_solver.solve_step(b, np.stack([np.zeros((2, 2)), dE]))
     assert rep.all_converged and list(rep.substeps) == [1, 1], rep.substeps
-    assert b.cell_path[0] == [0.5, 1.0] and b.solve(np.stack([dE, dE])).all_converged
+    assert b.cell_path[0] == [0.5, 1.0] and cell_solver.solve_step(b, np.stack([dE, dE])).all_converged
     assert np.array_equal(b.stress()[0], sub)
     b.commit()
     n = pk.n
@@ -285,7 +287,7 @@ def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
         b.load_state(committed)
         b.settings = SolverSettings(tol_eq=1e-8, max_restarts=10, max_substeps=substeps,
                                     relax_mass_floor=0.0)
-        rep = b.solve(dE)
+        rep = cell_solver.solve_step(b, dE)
         assert _converged_or_flagged(b, rep, f"max_substeps {substeps}"), rep
         out[substeps] = (rep, int(b.contact_counts()[0, 2]))
     (rep1, restarted), (rep4, stepped) = out[1], out[4]
@@ -334,7 +336,7 @@ def test_a_collapsing_cell_gets_through_at_the_substep_floor(ti_runtime, monkeyp
         b.load_state(state)
         b.cell_path[0] = list(path)
         calls.clear()
-        rep = b.solve(E)
+        rep = cell_solver.solve_step(b, E)
         _converged_or_flagged(b, rep, f"floor {floor}")  # finite, and flagged if failed
         out[floor] = rep, list(calls)
     (stalled, _), (rep, seen) = out[(1, 500)], out[(4, 2000)]
@@ -356,11 +358,11 @@ def _bend200_batch(copies, settings):
     pk = read_packing(Path(__file__).parents[1] / "taichi_gem" / "data" / "bend200.csv")
     params = ContactParams(kn=100.0, kt=70.0, phi_deg=25.0, cn=0.1, ct=0.1)
     b = _batch([pk] * copies, params, settings, bonds=True)
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     f = np.random.default_rng(1).uniform(0.5, 1.5, b.n * b.M)
     b.bond_initial_contacts(factors=f, zero_at_bonding=True)
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     return b
 
@@ -389,13 +391,13 @@ def test_substeps_in_a_compact_batch_give_the_same_bits(ti_runtime):
     for frac in (0.0, 0.25):
         b.load_state(committed)
         b.settings = replace(on, compact_fraction=frac)
-        rep = b.solve(steps)
+        rep = cell_solver.solve_step(b, steps)
         subs = list(rep.substeps)
         assert rep.all_converged and subs[2] >= 2 and subs[:2] + subs[3:] == [1] * 4, subs
         assert rep.rebuilds > 0
         stress = b.stress().copy()
         kept = dict(b._pre_restart[2])  # the committed state its restarts keep, lists as rebuilt
-        again = b.solve(1.01 * steps)
+        again = cell_solver.solve_step(b, 1.01 * steps)
         assert again.all_converged and again.substeps[2] >= 2, again.substeps
         b.commit()
         out[frac] = ((rep, again), stress, b.state_dict(), kept)
@@ -431,14 +433,14 @@ def test_growing_the_neighbour_slots_keeps_every_cells_trial_state(ti_runtime):
     dE = 1e-3 * MIXED
     for x in (b, ref):
         x.bond_initial_contacts()
-        assert x.solve(np.stack([dE, 2 * dE])).all_converged
+        assert cell_solver.solve_step(x, np.stack([dE, 2 * dE])).all_converged
     stress, res = b.stress().copy(), b.res.to_numpy().copy()
     err = b.err.to_numpy()
     b.err.from_numpy(err | np.array([kn_.ERR_OVERFLOW, 0], dtype=err.dtype))
     M0 = b.M
-    solver.rebuild_neighbours(b, np.array([True, False]))
-    solver.update_contacts(b, np.array([True, False]))
-    solver.compute_stress(b, np.ones(2, dtype=bool))
+    contacts.rebuild_neighbours(b, np.array([True, False]))
+    contacts.update_contacts(b, np.array([True, False]))
+    contacts.compute_stress(b, np.ones(2, dtype=bool))
     assert b.M > M0
     n = pk.n
     assert np.array_equal(b.stress()[1], stress[1])
@@ -465,16 +467,16 @@ def test_compact_write_back_grows_the_neighbour_slots(ti_runtime):
     from taichi_gem.cell import compact, solver
 
     b = _batch([jammed_hex(6, 6, seed=s) for s in (1, 2, 3, 4)])
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     dE = -1e-3 * U22 + 1e-3 * U12
     before = {k: b.entries(getattr(b, k)) for k in ("e_j", "T0", "bond0", "e_k")}
     cnt = b.e_cnt.to_numpy()
-    assert b.solve(dE).all_converged
+    assert cell_solver.solve_step(b, dE).all_converged
     ref = b.stress().copy()
     b.revert()
     sub = compact.extract(b, [1, 3])
-    solver._grow_entries(sub, solver._snapshot_entries(sub), sub.M + 3)
+    contacts.grow_entries(sub, contacts.snapshot_entries(sub), sub.M + 3)
     M0 = b.M
     compact.write_back(b, sub, [1, 3])
     assert b.M == M0 + 3 == sub.M
@@ -482,7 +484,7 @@ def test_compact_write_back_grows_the_neighbour_slots(ti_runtime):
     for k, v in before.items():
         a = b.entries(getattr(b, k))
         assert np.array_equal(a[:, :M0][valid[:, :M0]], v[valid[:, :M0]]), k
-    assert b.solve(dE).all_converged
+    assert cell_solver.solve_step(b, dE).all_converged
     assert np.array_equal(b.stress(), ref)
 
 
@@ -491,10 +493,10 @@ def test_compact_write_back_grows_the_neighbour_slots(ti_runtime):
                          ids=["kt/kn=1e-6", "kn=1e6x"])
 def test_stiffness_ratios_of_a_million(ti_runtime, params):
     b = _batch([jammed_hex(6, 6, seed=21)], params)
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
     for k in range(3):
-        rep = b.solve(-5e-4 * U22 + 5e-4 * U12)
+        rep = cell_solver.solve_step(b, -5e-4 * U22 + 5e-4 * U12)
         assert rep.all_converged, f"{params}: step {k}: {rep}"
         b.commit()
     assert np.all(np.isfinite(b.stress()))
@@ -504,14 +506,14 @@ def test_steps_100x_the_usual_end_converged_or_flagged(ti_runtime):
     """The examples load cells in steps of ~1e-4; here 1e-2 compression and shear on the
     200-disk frictional cell, and 1e-2 of mixed extension on a bonded one."""
     b = _batch([_rve200()])
-    assert b.solve(np.zeros((2, 2))).all_converged
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
     b.commit()
-    rep = b.solve(-1e-2 * U22 + 1e-2 * U12)
+    rep = cell_solver.solve_step(b, -1e-2 * U22 + 1e-2 * U12)
     _converged_or_flagged(b, rep, "1e-2 step, frictional")
     b = _batch([hexagonal_packing(6, 6, 0.5)],
                ContactParams(kn=50.0, kt=35.0, phi_deg=25.0, cn=0.5, ct=0.5))
     b.bond_initial_contacts()
-    rep = b.solve(1e-2 * MIXED)
+    rep = cell_solver.solve_step(b, 1e-2 * MIXED)
     _converged_or_flagged(b, rep, "1e-2 step, bonded")
     assert b.contact_counts()[0, 2] > 0, "bonds must break at 1 % strain"
 
@@ -532,14 +534,14 @@ def test_ten_thousand_small_steps_do_not_drift(ti_runtime):
                    SolverSettings(tol_eq=tol_eq))
         b.bond_initial_contacts()
         for _ in range(n):
-            rep = b.solve(1e-3 / n * MIXED)
+            rep = cell_solver.solve_step(b, 1e-3 / n * MIXED)
             assert rep.all_converged, rep
             b.commit()
         assert b.contact_counts()[0, 2] == 0, "no bond may break on this path"
         S = b.stress()[0]
         # the committed end state, re-evaluated from scratch, is an equilibrium: a zero
         # step needs no iteration and leaves Sigma as it is
-        rep = b.solve(np.zeros((2, 2)))
+        rep = cell_solver.solve_step(b, np.zeros((2, 2)))
         assert rep.all_converged and rep.iterations[0] == 0, f"{n} steps: drifted off {rep}"
         np.testing.assert_allclose(b.stress()[0], S, rtol=0, atol=1e-14 * np.abs(S).max())
         return S
@@ -593,19 +595,19 @@ def test_a_trial_past_its_allowance_of_failed_cells_abandons_the_rest(ti_runtime
     shape = np.array([[-1.0, 0.3], [0.3, -0.5]])
     dE = np.stack([3e-3 * shape, 1e-2 * shape])
     b = _batch([jammed_hex(4, 4, seed=3)] * 2, P, SolverSettings(tol_eq=1e-10))
-    b.solve(np.zeros((2, 2)))
+    cell_solver.solve_step(b, np.zeros((2, 2)))
     b.commit()
     b.settings = SolverSettings(tol_eq=1e-10, max_newton=10, max_relax=0, tol_stall=1e-10,
                                 max_substeps=4)
-    free = b.solve(dE)
+    free = cell_solver.solve_step(b, dE)
     assert list(free.converged) == [True, False] and free.substeps[0] == 3, free
     S, path = b.stress().copy(), {c: list(p) for c, p in b.cell_path.items()}
     b.revert()
-    within = b.solve(dE, give_up=1)
+    within = cell_solver.solve_step(b, dE, give_up=1)
     assert np.array_equal(b.stress(), S) and b.cell_path == path
     assert np.array_equal(within.iterations, free.iterations)
     b.revert()
-    doomed = b.solve(dE, give_up=0)
+    doomed = cell_solver.solve_step(b, dE, give_up=0)
     assert not doomed.converged.any() and doomed.error[0] & ERR_ABANDONED, doomed
     assert not doomed.error[1] & ERR_ABANDONED, "B failed on its own"
     assert doomed.iterations[0] < free.iterations[0], (doomed.iterations, free.iterations)

@@ -87,7 +87,7 @@ def cell_kt(batch, c, reg=None) -> sp.csr_matrix:
 
     (K v)_i = sum_e J_e (v_j[:2] - v_i[:2], v_i[2] + v_j[2]) + reg kn v_i, so block (i, i)
     gets J_e S and block (i, j) gets J_e, with S = diag(-1, -1, 1). Call after
-    :func:`taichi_gem.cell.solver.prepare_operators`.
+    :func:`taichi_gem.cell.contacts.prepare_operators`.
     """
     return cell_kts(batch, [c], reg)[0]
 

@@ -39,6 +39,7 @@ from taichi.lang._ndarray import ScalarNdarray
 from taichi.lang.matrix import MatrixNdarray, VectorNdarray
 from taichi.lang.util import to_numpy_type
 
+from taichi_gem.cell import contacts
 from taichi_gem.cell.kernels import state as kst
 from taichi_gem.runtime.backend import runtime_info, serial_launches
 from taichi_gem.packing.disks import Packing
@@ -156,12 +157,10 @@ class CellBatch:
         # the predictor of the next solve (solver.predictor_of)
         self.sens_np: np.ndarray | None = None
         self.sens_ok = np.zeros(self.C, dtype=bool)
-        from taichi_gem.cell import solver
-
         all_cells = np.ones(self.C, dtype=bool)
-        solver.rebuild_neighbours(self, all_cells)
-        solver.update_contacts(self, all_cells)
-        solver.compute_stress(self, all_cells)
+        contacts.rebuild_neighbours(self, all_cells)
+        contacts.update_contacts(self, all_cells)
+        contacts.compute_stress(self, all_cells)
         self._check_overlaps()
 
     # ------------------------------------------------------------------ allocation
@@ -296,8 +295,6 @@ class CellBatch:
         ``cn``, ``ct`` default to each cell's ContactParams; ``factors`` is an optional
         (n*M,) multiplier per entry (random strengths). Requires ``features.bonds``.
         """
-        from taichi_gem.cell import solver
-
         if not self.features.bonds:
             raise ValueError("this batch was built without bonds (features.bonds is False)")
         mask = self.mask(cells)
@@ -317,22 +314,8 @@ class CellBatch:
                           self.e_own, self.dist, cn_a, ct_a, fac, float(gap_tol),
                           int(bool(zero_at_bonding)), self.bond0, self.cnf, self.ctf, self.dref,
                           self.serial)
-        solver.update_contacts(self, mask.astype(bool))
-        solver.compute_stress(self, mask.astype(bool))
-
-    def solve(self, dE, cells=None, give_up=None):
-        """Trial step: equilibrium under step strain dE (tensor (2,2) or (C,2,2));
-        ``give_up``: stop once more than that many cells have failed
-        (:func:`taichi_gem.cell.solver.solve_step`)."""
-        from taichi_gem.cell import solver
-
-        return solver.solve_step(self, dE, cells, give_up)
-
-    def tangent(self, cells=None) -> np.ndarray:
-        """Consistent tangent (C, 3, 3) of the current (converged) trial state."""
-        from taichi_gem.cell import solver
-
-        return solver.tangent(self, cells)
+        contacts.update_contacts(self, mask.astype(bool))
+        contacts.compute_stress(self, mask.astype(bool))
 
     def commit(self, cells=None) -> None:
         """Accept the trial state of the (masked) cells; record broken bonds."""
@@ -368,10 +351,8 @@ class CellBatch:
         self.H0.from_numpy(self.H0_np.astype(self.npf))
         self.dE.from_numpy(self.dE_np.astype(self.npf))
         # the trial arrays now describe the committed state as a zero step (l0 = l)
-        from taichi_gem.cell import solver
-
-        solver.update_contacts(self, mask)
-        solver.compute_stress(self, mask)
+        contacts.update_contacts(self, mask)
+        contacts.compute_stress(self, mask)
         return new
 
     # ------------------------------------------------------------------ restarts
@@ -431,8 +412,6 @@ class CellBatch:
 
     def revert(self, cells=None) -> None:
         """Discard the trial state of the (masked) cells (back to the last commit)."""
-        from taichi_gem.cell import solver
-
         mask = self.mask(cells).astype(bool)
         self._restore_cells(mask)
         self._forget_paths(mask)
@@ -441,8 +420,8 @@ class CellBatch:
         self.dE_np[mask] = 0.0
         self.dE.from_numpy(self.dE_np.astype(self.npf))
         self.err_np[mask] = 0
-        solver.update_contacts(self, mask)
-        solver.compute_stress(self, mask)
+        contacts.update_contacts(self, mask)
+        contacts.compute_stress(self, mask)
 
     def _record_cracks(self, mask):
         """Append (step, cell, i, j, mode, x, y) rows for bonds broken in this trial."""
@@ -490,8 +469,6 @@ class CellBatch:
 
     def load_state(self, state: dict) -> None:
         """Restore a :meth:`state_dict` taken from a batch built from the same packings."""
-        from taichi_gem.cell import solver
-
         if int(state["n"]) != self.n or int(state["C"]) != self.C:
             raise ValueError(f"checkpoint holds {int(state['C'])} cells / {int(state['n'])} disks, "
                              f"this batch {self.C} / {self.n}")
@@ -519,8 +496,8 @@ class CellBatch:
         else:
             self.sens_np, self.sens_ok = None, np.zeros(self.C, dtype=bool)
         all_cells = np.ones(self.C, dtype=bool)
-        solver.update_contacts(self, all_cells)
-        solver.compute_stress(self, all_cells)
+        contacts.update_contacts(self, all_cells)
+        contacts.compute_stress(self, all_cells)
 
     # ------------------------------------------------------------------ results
     def stress(self) -> np.ndarray:
@@ -529,9 +506,8 @@ class CellBatch:
 
     def stress_voigt(self) -> np.ndarray:
         """(C, 3) Voigt stress [S11, S22, S12] (symmetric part), MPa."""
-        from taichi_gem.cell.solver import tensor_to_voigt_stress
 
-        return tensor_to_voigt_stress(self.stress())
+        return contacts.tensor_to_voigt_stress(self.stress())
 
     def fabric_tensor(self) -> np.ndarray:
         """(C, 2, 2) fabric tensor P (42) of the trial contacts."""

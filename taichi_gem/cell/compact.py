@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from taichi_gem.cell import contacts
 from taichi_gem.cell.batch import CellBatch
 
 # per-disk and per-entry arrays that hold the committed state, the neighbour lists and the
-# trial fluctuation (the trial forces follow from them by solver.update_contacts)
+# trial fluctuation (the trial forces follow from them by contacts.update_contacts)
 DISK_ARRAYS = ("s", "theta", "du", "s_build", "e_cnt")
 ENTRY_ARRAYS = ("T0", "bond0", "cnf", "ctf", "dref", "e_k", "e_own")
 
@@ -105,8 +106,6 @@ def extract(batch, cells) -> CellBatch:
     """A new batch holding ``cells`` (indices into ``batch``, in order) in their current
     committed and trial state. Cells in the middle of equilibrium restarts
     (``batch._pre_restart``) cannot be moved: restore them first."""
-    from taichi_gem.cell import solver
-
     cells = np.asarray(cells, dtype=np.int64)
     if any(int(c) in batch._pre_restart for c in cells):
         raise ValueError("extract: a cell is in the middle of its restarts")
@@ -118,8 +117,8 @@ def extract(batch, cells) -> CellBatch:
     sub.step_index = batch.step_index
     sub.rebuilds = 0
     every = np.ones(sub.C, dtype=bool)
-    solver.update_contacts(sub, every)
-    solver.compute_stress(sub, every)
+    contacts.update_contacts(sub, every)
+    contacts.compute_stress(sub, every)
     return sub
 
 
@@ -127,12 +126,10 @@ def write_back(batch, sub, cells) -> None:
     """Copy the state of the compact batch ``sub`` (from :func:`extract` of ``cells``) back
     into ``batch``: committed and trial state, the restarts in progress (revert still goes
     back to the committed state) and their cracks; neighbour slots grow if ``sub``'s did."""
-    from taichi_gem.cell import solver
-
     cells = np.asarray(cells, dtype=np.int64)
     grown = sub.M > batch.M
     if grown:
-        solver._grow_entries(batch, solver._snapshot_entries(batch), sub.M)
+        contacts.grow_entries(batch, contacts.snapshot_entries(batch), sub.M)
     for c_sub, c in enumerate(cells):
         c, c_sub = int(c), int(c_sub)
         if c_sub in sub._pre_restart:
@@ -146,6 +143,6 @@ def write_back(batch, sub, cells) -> None:
     mask = np.zeros(batch.C, dtype=bool)
     mask[cells] = True
     if grown:  # the growth cleared every cell's trial contact arrays
-        solver.update_contacts(batch, ~mask)
-    solver.update_contacts(batch, mask)
-    solver.compute_stress(batch, mask)
+        contacts.update_contacts(batch, ~mask)
+    contacts.update_contacts(batch, mask)
+    contacts.compute_stress(batch, mask)

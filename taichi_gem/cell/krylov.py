@@ -36,7 +36,7 @@ class StiffnessOperator:
     kind 'KS': symmetric iteration matrix; kind 'KT': exact Jacobian of the step map.
     ``reg`` adds reg * kn * v (rattlers, free rotations), the batch's per-cell ``shift``
     adds shift[c] * kn * v (the pseudo-time term of the Newton iteration; zero otherwise). The per-entry coefficients
-    must be current: :func:`taichi_gem.cell.solver.prepare_operators` after every contact
+    must be current: :func:`taichi_gem.cell.contacts.prepare_operators` after every contact
     update.
     """
 

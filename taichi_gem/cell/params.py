@@ -84,13 +84,13 @@ class SolverSettings:
         Relative residual of the three condensation solves for the tangent C (default
         1e-6: C to about 2e-7 of its size, measured against a 1e-12 solve on 200-disk
         cells after mixed steps; 1e-8 gives 2e-9 at 1.2x the tangent's time). The solves
-        start from the last tangent's solution (``solver._warm_start``), whose result is
+        start from the last tangent's solution (``tangent.warm_start``), whose result is
         also the next solve's predictor (docs/decisions/cell-newton-stragglers.md).
         Scene key ``[cells] tangent_rtol``.
     tangent_lu : bool
         A cell whose Krylov condensation solves miss ``tangent_rtol`` (a collapsing cell:
         K_T near-singular or indefinite) is solved again by a sparse LU of its assembled
-        K_T (:func:`taichi_gem.cell.solver.tangent`), so its tangent stays the consistent one.
+        K_T (:func:`taichi_gem.cell.tangent.consistent_tangent`), so its tangent stays the consistent one.
         On by default; scene key ``[cells] tangent_lu``.
     max_newton : int
         Outer (projection / residual) iterations per step before a cell is declared

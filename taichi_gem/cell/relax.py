@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from taichi_gem.cell import contacts
 from taichi_gem.cell.kernels import krylov as kk
 from taichi_gem.cell.kernels import relax as kr
 from taichi_gem.runtime.backend import cell_loops
@@ -41,8 +42,6 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
     On return the cells' contacts and residuals are current (``batch.res``,
     ``batch.resmax_np``, ...), and their operators must be prepared again.
     """
-    from taichi_gem.cell import solver
-
     b = batch
     st = b.settings
     C = b.C
@@ -56,10 +55,10 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
     alpha = np.full(C, ALPHA0)
     npos = np.zeros(C, dtype=np.int64)
     b.set_active(act)
-    kk.lincomb(b.d_cell, b.active, solver._scal(b, 0.0), v, solver._scal(b, 0.0, "b"), v, v,
+    kk.lincomb(b.d_cell, b.active, contacts.cell_scalar(b, 0.0), v, contacts.cell_scalar(b, 0.0, "b"), v, v,
                b.serial)
-    solver.update_contacts(b, act)
-    solver.prepare_operators(b, act, shift=b.settings.relax_mass_floor)
+    contacts.update_contacts(b, act)
+    contacts.prepare_operators(b, act, shift=b.settings.relax_mass_floor)
     if cell_loops():
         return _relax_in_chunks(b, act, target, cap, cells)
     for k in range(int(cap[act].max())):
@@ -92,9 +91,9 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
         kr.fire_move(b.d_cell, b.active, b.fire_coef, z, b.r, st.max_step_fraction, v, b.du,
                      b.serial)
         kk.remove_mean_translation(b.d0, b.nd, b.active, b.du, b.serial)
-        solver.update_contacts(b, act)
+        contacts.update_contacts(b, act)
         steps[act] += 1
-    solver._ratios(b, np.asarray(cells, dtype=bool))
+    contacts.residual_ratios(b, np.asarray(cells, dtype=bool))
     return steps
 
 
@@ -102,16 +101,14 @@ def _check(b, act, target, k) -> np.ndarray:
     """The check every CHECK_EVERY steps (step k): the cells still above ``target`` (and
     finite) stay active; after the first, stale neighbour lists are rebuilt and the
     operators (the FIRE mass) prepared again for them."""
-    from taichi_gem.cell import solver
-
-    ratio, bad = solver._ratios(b, act)
+    ratio, bad = contacts.residual_ratios(b, act)
     act = act & ~bad & (ratio > target)
     if act.any() and k > 0:
-        stale = solver.lists_stale(b, act)
+        stale = contacts.lists_stale(b, act)
         if stale.any():
-            solver.rebuild_neighbours(b, stale)
-            solver.update_contacts(b, stale)
-        solver.prepare_operators(b, act, shift=b.settings.relax_mass_floor)
+            contacts.rebuild_neighbours(b, stale)
+            contacts.update_contacts(b, stale)
+        contacts.prepare_operators(b, act, shift=b.settings.relax_mass_floor)
     return act
 
 
@@ -119,8 +116,6 @@ def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
     """The loop of :func:`relax` with the CHECK_EVERY steps between two checks of a cell
     in one launch (kernels_relax.fire_steps, each cell in one thread): the same steps,
     checks and bits, without the host's part of every step."""
-    from taichi_gem.cell import solver
-
     st = b.settings
     C = b.C
     b.upload(b.fire_coef, np.tile(np.array([DT0, ALPHA0, 0.0]), (C, 1)))
@@ -144,5 +139,5 @@ def _relax_in_chunks(b, act, target, cap, cells) -> np.ndarray:
                       b.cnf, b.ctf, b.dref, b.N, b.T, b.status, b.bond, b.nvec, b.dist, b.lvec,
                       b.l0vec, b.features.bonds, b.serial)
         steps = b.host(counters)[:, 1].astype(np.int64)
-    solver._ratios(b, np.asarray(cells, dtype=bool))
+    contacts.residual_ratios(b, np.asarray(cells, dtype=bool))
     return steps

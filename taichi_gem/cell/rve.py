@@ -15,6 +15,8 @@ import numpy as np
 
 from taichi_gem.packing.disks import Packing
 from taichi_gem.cell.params import ContactParams, SolverSettings
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.tangent import consistent_tangent
 
 COLUMNS = ("xi", "E11", "E22", "E12", "S11", "S22", "S12", "iterations", "residual",
            "contacts", "sliding", "broken")
@@ -85,14 +87,14 @@ def run_rve(
     batch = CellBatch([packing], params, settings)
     if params.cohesive:
         batch.bond_initial_contacts()
-    rep = batch.solve(np.zeros((2, 2)))
+    rep = cell_solver.solve_step(batch, np.zeros((2, 2)))
     if not rep.all_converged:
         raise RveError(
             f"the initial packing does not reach equilibrium (residual {rep.residual[0]:.3g} "
             f"of the mean contact force after {rep.iterations[0]} iterations)"
         )
     batch.commit()
-    tangent = batch.tangent()[0] if want_tangent else None
+    tangent = consistent_tangent(batch)[0] if want_tangent else None
     rows = [_row(batch, 0.0, np.zeros((2, 2)), int(rep.iterations[0]), float(rep.residual[0]))]
     dxi = xi_end / steps
     for k in range(1, steps + 1):
@@ -106,7 +108,7 @@ def run_rve(
 
 def _advance(batch, dE, levels, k):
     """Take the step dE, halving it on failure; returns (iterations, residual)."""
-    rep = batch.solve(dE)
+    rep = cell_solver.solve_step(batch, dE)
     if rep.all_converged:
         batch.commit()
         return int(rep.iterations[0]), float(rep.residual[0])
@@ -204,12 +206,12 @@ def _steer(packing, pressure, params, settings, tol, max_step, max_steps):
     from taichi_gem.cell.batch import CellBatch
 
     b = CellBatch([packing], params, settings or SolverSettings(max_restarts=10))
-    rep = b.solve(np.zeros((2, 2)))
+    rep = cell_solver.solve_step(b, np.zeros((2, 2)))
     if not rep.all_converged:
         raise RveError(f"the packing does not equilibrate (residual {rep.residual[0]:.2e})")
     b.commit()
     steps = 0
-    J = b.tangent()[0][:2, :2]  # d(S11, S22) / d(E11, E22), then Broyden updates
+    J = consistent_tangent(b)[0][:2, :2]  # d(S11, S22) / d(E11, E22), then Broyden updates
     miss_prev = e = None
     while True:
         S = b.stress()[0]

@@ -45,6 +45,10 @@ from taichi_gem.cell.kernels.neighbors import (
     ERR_OVERFLOW,
     ERR_STALLED,
 )
+from taichi_gem.cell import solver as cell_solver
+from taichi_gem.cell.batch import CellBatch
+from taichi_gem.cell.contacts import voigt_to_tensor
+from taichi_gem.cell.tangent import consistent_tangent
 
 __all__ = [
     "CellMaterial",
@@ -114,7 +118,7 @@ class CellStats:
     tangent_direct : int
         Cell tangents (summed over trials) whose condensation solves missed the Krylov
         tolerance and were done by a sparse LU of the cell's K_T instead
-        (``CellBatch.tangent_direct``, :func:`taichi_gem.cell.solver.tangent`).
+        (``CellBatch.tangent_direct``, :func:`taichi_gem.cell.tangent.consistent_tangent`).
     loose_cells : int
         Cell solves (summed over trials) accepted at ``tol_stall`` after a stall
         (error bit ``ERR_LOOSE``; see :class:`~taichi_gem.cell.params.SolverSettings`).
@@ -244,7 +248,7 @@ class CellMaterial:
         self._trial_tangent: np.ndarray | None = None
         self.committed_tangent: np.ndarray | None = None
         if prepare:
-            rep = batch.solve(np.zeros((2, 2)))
+            rep = cell_solver.solve_step(batch, np.zeros((2, 2)))
             if not rep.all_converged:
                 bad = np.flatnonzero(~rep.converged)
                 raise ValueError(
@@ -317,8 +321,6 @@ class CellMaterial:
             When any cell does not reach equilibrium (or gives a non-finite stress or
             tangent); the message names the Gauss points, residuals and error bits.
         """
-        from taichi_gem.cell.solver import voigt_to_tensor
-
         E_step = np.asarray(E_step, dtype=np.float64)
         if E_step.shape != (self.n_gp, 3):
             raise ValueError(f"E_step must have shape {(self.n_gp, 3)}, got {E_step.shape}")
@@ -326,7 +328,7 @@ class CellMaterial:
         self.stats.trials += 1
         t0 = time.perf_counter()
         self._last_tangent_s = 0.0
-        rep = b.solve(voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
+        rep = cell_solver.solve_step(b, voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
         t1 = time.perf_counter()
         self.stats.solve_s += t1 - t0
         self.last_report = rep
@@ -338,7 +340,7 @@ class CellMaterial:
             self.stats.last_failure = self._failure_message(rep, E_step)
             raise MaterialFailure(self.stats.last_failure)
         stress = b.stress_voigt()
-        tangent = b.tangent()
+        tangent = consistent_tangent(b)
         self._last_tangent_s = time.perf_counter() - t1
         self.stats.tangent_s += self._last_tangent_s
         if np.any(b.err_np & ERR_KRYLOV):
@@ -517,7 +519,6 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
     CellMaterial
         Prepared and committed.
     """
-    from taichi_gem.cell.batch import CellBatch
 
     if not isinstance(packings, (list, tuple)):
         packings = [packings] * n_gp
