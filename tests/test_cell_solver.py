@@ -465,6 +465,35 @@ def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runt
     assert err < 1e-6, f"K_T v vs -dr: rel err {err:.2e}"
 
 
+@pytest.mark.parametrize("slip_factor", [1.0, 0.3])
+def test_assembled_ks_agrees_with_the_kernels_on_sliding_contacts(ti_runtime, slip_factor):
+    """The NumPy twin (assemble.cell_ks) and the matrix-free K_S of the kernels give the
+    same K_S v on a cell with sliding contacts, for the shipped slip_factor (1: sliding
+    contacts keep kt) and others (a twin that drops sliding contacts' slip_factor * kt
+    misses by ~kt |v| on them)."""
+    from dataclasses import replace
+
+    from taichi_gem.cell.krylov import StiffnessOperator
+
+    b = equilibrated([jammed_hex(6, 6, seed=11)], ContactParams(phi_deg=5.0))
+    b.settings = replace(b.settings, slip_factor=slip_factor)
+    for _ in range(2):
+        assert cell_solver.solve_step(b, 1e-3 * U12).all_converged
+        b.commit()
+    assert cell_solver.solve_step(b, 1e-3 * U12).all_converged
+    assert (b.contacts(0)["status"] == 2).sum() >= 5, "need sliding contacts"
+    m = np.ones(1, bool)
+    contacts.prepare_operators(b, m)
+    v = np.random.default_rng(1).standard_normal((b.n, 3))
+    b.work["p"].from_numpy(v)
+    b.set_active(m.astype(np.int32))
+    StiffnessOperator(b, "KS", b.settings.reg).apply(b.work["p"], b.work["q"])
+    kernel = b.work["q"].to_numpy().astype(np.float64).ravel()
+    twin = cell_ks(b, 0) @ v.ravel()
+    err = np.abs(kernel - twin).max() / np.abs(twin).max()
+    assert err < 1e-12, f"K_S v: kernels vs assembled, rel err {err:.2e}"
+
+
 def test_checkpoint_restores_a_run_bitwise(ti_runtime):
     p = jammed_hex(6, 6, seed=16)
     prm = ContactParams(phi_deg=10.0, cn=0.3, ct=0.3)

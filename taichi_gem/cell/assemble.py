@@ -3,7 +3,9 @@
 The same iteration matrix K_S as :mod:`taichi_gem.cell.kernels.stiffness`, built from a
 cell's contact list with NumPy: per contact the 6x6 block B^T D B with
 B mapping the two disks' generalized displacements (u1, u2, r*omega) to
-(n.dl, t.dl - dW) and D = diag(kn, kt_eff): the paper's (A.15). Used to check the
+(n.dl, t.dl - dW) and D = diag(kn, kt_eff): the paper's (A.15), with kt_eff = kt on
+sticking and bonded contacts and ``slip_factor * kt`` on sliding ones (as the kernels'
+``ks_tangential``). Used to check the
 matrix-free PCG against a direct solve, and as the loop-over-cells baseline of
 ``benchmarks/bench_cell.py``.
 """
@@ -17,7 +19,8 @@ import scipy.sparse.linalg as spla
 from taichi_gem.cell.contact_law import BONDED, OPEN, STICK
 
 
-def assemble_ks(n_disks, i, j, status, N, nvec, dist, kn, kt, reg=0.0) -> sp.csr_matrix:
+def assemble_ks(n_disks, i, j, status, N, nvec, dist, kn, kt, reg=0.0,
+                slip_factor=1.0) -> sp.csr_matrix:
     """K_S of one cell, (3 n, 3 n) CSR, dofs (u1, u2, r*omega) per disk.
 
     Parameters
@@ -37,6 +40,8 @@ def assemble_ks(n_disks, i, j, status, N, nvec, dist, kn, kt, reg=0.0) -> sp.csr
         Spring stiffness, N/mm.
     reg : float
         reg * kn is added on the diagonal.
+    slip_factor : float
+        Fraction of kt a sliding contact keeps (``SolverSettings.slip_factor``).
     """
     keep = status != OPEN
     i, j, status, N, nvec, dist = i[keep], j[keep], status[keep], N[keep], nvec[keep], dist[keep]
@@ -51,7 +56,7 @@ def assemble_ks(n_disks, i, j, status, N, nvec, dist, kn, kt, reg=0.0) -> sp.csr
     B[:, 1, 3:5] = t
     B[:, 1, 2] = -1.0
     B[:, 1, 5] = -1.0
-    kte = np.where((status == STICK) | (status == BONDED), kt, 0.0)
+    kte = np.where((status == STICK) | (status == BONDED), kt, slip_factor * kt)
     D = np.zeros((m, 2, 2))
     D[:, 0, 0] = kn
     D[:, 1, 1] = kte
@@ -73,13 +78,15 @@ def direct_increment(K, rhs) -> np.ndarray:
 
 
 def cell_ks(batch, c, reg=None) -> sp.csr_matrix:
-    """K_S of cell c of a batch, assembled from its current trial contacts."""
+    """K_S of cell c of a batch, assembled from its current trial contacts (the batch's
+    ``settings.slip_factor`` on sliding contacts)."""
     con = batch.contacts(c)
     sl = batch.cell_slice(c)
     reg = batch.settings.reg if reg is None else reg
     dist = np.linalg.norm(con["l"], axis=1)
     return assemble_ks(sl.stop - sl.start, con["i"], con["j"], con["status"], con["N"],
-                       con["n"], dist, batch.params[c].kn, batch.params[c].kt, reg)
+                       con["n"], dist, batch.params[c].kn, batch.params[c].kt, reg,
+                       batch.settings.slip_factor)
 
 
 def cell_kt(batch, c, reg=None) -> sp.csr_matrix:
