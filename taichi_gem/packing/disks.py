@@ -7,7 +7,8 @@ File format::
     x,y,r                   header
     0.512,1.203,0.25        one disk per row: centre (mm) and radius (mm)
 
-Centres may lie outside [0, L) (they are taken modulo the cell). Bad files raise
+Centres may lie outside [0, L) (they are taken modulo the cell). The file is UTF-8 text; a
+leading byte-order mark (spreadsheets write one) is dropped. Bad files raise
 :class:`PackingError` with a one-line message naming the file, line and value.
 """
 
@@ -88,8 +89,19 @@ class Packing:
         return Packing(np.mod(self.x, self.cell), self.r, self.cell, dict(self.meta))
 
 
+def _decoded(raw: bytes, path, lineno: int) -> str:
+    """Line ``lineno`` of a packing file as text: UTF-8, a leading byte-order mark (which
+    spreadsheets write) dropped; other bytes are a :class:`PackingError` naming the line."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise PackingError(f"{path}:{lineno}: byte {exc.start + 1} of the line is not UTF-8 "
+                           f"text ({raw[exc.start:exc.start + 1]!r}); save the file as UTF-8") from None
+    return text.removeprefix("\ufeff") if lineno == 1 else text
+
+
 def read_packing(path, cell=None) -> Packing:
-    """Read a packing CSV.
+    """Read a packing CSV (UTF-8; a byte-order mark is allowed).
 
     Parameters
     ----------
@@ -106,39 +118,38 @@ def read_packing(path, cell=None) -> Packing:
     meta: dict[str, str] = {}
     rows = []
     header = None
-    with path.open() as fh:
-        for lineno, raw in enumerate(fh, start=1):
-            line = raw.strip()
-            if not line:
+    for lineno, raw in enumerate(path.read_bytes().splitlines(), start=1):
+        line = _decoded(raw, path, lineno).strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            words = line[1:].split()
+            if not words:
                 continue
-            if line.startswith("#"):
-                words = line[1:].split()
-                if not words:
-                    continue
-                if words[0] == "cell":
-                    if len(words) != 3:
-                        raise PackingError(f"{path}:{lineno}: '# cell' needs two lengths L1 L2 (mm)")
-                    try:
-                        file_cell = (float(words[1]), float(words[2]))
-                    except ValueError:
-                        raise PackingError(f"{path}:{lineno}: cell lengths {words[1:]} are not numbers") from None
-                elif len(words) >= 2:
-                    meta[words[0]] = " ".join(words[1:])
-                continue
-            if header is None:
-                header = [h.strip().lower() for h in line.split(",")]
-                for need in ("x", "y", "r"):
-                    if need not in header:
-                        raise PackingError(f"{path}:{lineno}: header must name columns x,y,r, got {line!r}")
-                ix, iy, ir = (header.index(k) for k in ("x", "y", "r"))
-                continue
-            parts = line.split(",")
-            if len(parts) != len(header):
-                raise PackingError(f"{path}:{lineno}: expected {len(header)} values, got {len(parts)}")
-            try:
-                rows.append((float(parts[ix]), float(parts[iy]), float(parts[ir])))
-            except ValueError:
-                raise PackingError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
+            if words[0] == "cell":
+                if len(words) != 3:
+                    raise PackingError(f"{path}:{lineno}: '# cell' needs two lengths L1 L2 (mm)")
+                try:
+                    file_cell = (float(words[1]), float(words[2]))
+                except ValueError:
+                    raise PackingError(f"{path}:{lineno}: cell lengths {words[1:]} are not numbers") from None
+            elif len(words) >= 2:
+                meta[words[0]] = " ".join(words[1:])
+            continue
+        if header is None:
+            header = [h.strip().lower() for h in line.split(",")]
+            for need in ("x", "y", "r"):
+                if need not in header:
+                    raise PackingError(f"{path}:{lineno}: header must name columns x,y,r, got {line!r}")
+            ix, iy, ir = (header.index(k) for k in ("x", "y", "r"))
+            continue
+        parts = line.split(",")
+        if len(parts) != len(header):
+            raise PackingError(f"{path}:{lineno}: expected {len(header)} values, got {len(parts)}")
+        try:
+            rows.append((float(parts[ix]), float(parts[iy]), float(parts[ir])))
+        except ValueError:
+            raise PackingError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
     if header is None:
         raise PackingError(f"{path}: no header line x,y,r")
     if not rows:
