@@ -120,6 +120,47 @@ def test_newton_converges_quadratically_with_exact_tangent():
     assert order2[-1] < 1.3, f"wrong tangent gave order {order2}, residuals {e2}"
 
 
+class LazyCubic(Cubic):
+    """:class:`Cubic` with the optional lazy protocol: ``trial_stress`` then, when the
+    solver asks, ``trial_tangent`` of that trial; counts the tangents computed."""
+
+    def __init__(self, n_gp, **kw):
+        super().__init__(n_gp, **kw)
+        self.tangents = 0
+
+    def trial_stress(self, E_step):
+        stress, self._pending = self.trial(E_step)
+        return stress
+
+    def trial_tangent(self):
+        self.tangents += 1
+        return self._pending
+
+
+def test_a_lazy_material_skips_the_converged_iterates_tangent():
+    """With ``trial_stress``/``trial_tangent`` the last iterate's tangent is not computed
+    when the residual and the last tangent's correction already pass the tests: one
+    tangent fewer per step, the same iterations, and the same answer to the tolerance."""
+    mesh, loading = sheared_block()
+    eager, lazy = Cubic(mesh.n_gp), LazyCubic(mesh.n_gp)
+    kw = dict(rtol=1e-10, utol=1e-10)
+    a = solve_step(mesh, eager, initial_state(mesh, eager), loading(1.0), **kw)
+    b = solve_step(mesh, lazy, initial_state(mesh, lazy), loading(1.0), **kw)
+    assert a.converged and b.converged, (a.message, b.message)
+    assert "tangent of the iterate before" in b.message, b.message
+    assert b.iterations == a.iterations and lazy.tangents == b.iterations - 1
+    scale = np.abs(a.u).max()
+    assert np.abs(b.u - a.u).max() <= 1e-9 * scale, np.abs(b.u - a.u).max() / scale
+    # the returned state carries the last tangent that was computed (the iterate before)
+    assert np.all(np.isfinite(b.state.tangent)) and not np.array_equal(b.state.tangent,
+                                                                      a.state.tangent)
+    # a residual above the tolerance never converges lazily: a wrong (30 % too stiff)
+    # tangent still needs its tangents and its iterations
+    wrong = LazyCubic(mesh.n_gp, tangent_scale=1.3)
+    c = solve_step(mesh, wrong, initial_state(mesh, wrong), loading(1.0), max_iter=6, **kw)
+    assert not c.converged and wrong.tangents == c.iterations
+
+
 def test_trials_get_the_total_step_increment():
     """Every trial's E_step is B (u_trial - u_committed); the last one is the returned state."""
     mesh, loading = sheared_block()

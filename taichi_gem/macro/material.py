@@ -12,6 +12,11 @@ at most one trial state:
 - ``revert()`` discards the trial state (the committed state is untouched).
 - ``trial`` raises :class:`MaterialFailure` when it cannot produce a state (e.g. a granular
   cell did not reach equilibrium); the solver treats that as a failed step and bisects.
+- Optionally, ``trial_stress(E_step)`` does the work of ``trial`` but the tangent, and
+  ``trial_tangent()`` then returns the tangent of that last trial (or raises
+  :class:`MaterialFailure`). A material that has both gets its tangent computed only where
+  the Newton iteration goes on from an iterate (:mod:`taichi_gem.macro.newton`, "Lazy
+  tangents"); a later ``commit`` keeps the last trial either way.
 
 Units and signs: strain Voigt ``[E11, E22, gamma12]`` (engineering shear), stress
 ``[S11, S22, S12]`` in MPa, tension-positive; tangent ``C = dSigma/dE`` (n_gp, 3, 3) MPa in

@@ -38,6 +38,16 @@ constraint keeps it (``v . du = 0`` once it holds), so a shortened one does too.
 :class:`~taichi_gem.macro.material.MaterialFailure`, a singular committed tangent too, a
 non-finite value or ``max_iter`` iterations end the step with ``converged=False``; the caller
 reverts the material and cuts the step.
+
+Lazy tangents. A material with the optional methods ``trial_stress(E_step)`` and
+``trial_tangent()`` (:class:`~taichi_gem.macro.material.MaterialPoint`) is asked for an
+iterate's tangent only when the step goes on from it: where the residual already passes its
+test, the correction of the last tangent computed (the iterate before's, or the committed
+one) decides the displacement and strain tests, and the step converges without the
+converged iterate's own tangent; the returned state then carries that last tangent, which
+the next step's predictor uses. The two corrections differ by (K_k - K_(k-1)) du, of second
+order near the solution; the cells' tangent is about a third of a coupled trial
+(docs/decisions/lazy-tangent.md).
 """
 
 from __future__ import annotations
@@ -297,8 +307,11 @@ def newton_step(mesh, material: MaterialPoint, state: State, constraint: Constra
                           load_factor=c.load_factor(mu), attempt=u.copy(),
                           controlled=c.controlled)
 
+    lazy = callable(getattr(material, "trial_stress", None)) and callable(
+        getattr(material, "trial_tangent", None))
     u = state.u.copy()
-    first = c.predictor(state, assemble_stiffness(quad, state.tangent, s.thickness))
+    K_last = assemble_stiffness(quad, state.tangent, s.thickness)  # of the last tangent
+    first = c.predictor(state, K_last)
     ref = s.atol
     if first is None:
         return result(False, state, np.zeros(mesh.n_dofs), ref,
@@ -311,7 +324,10 @@ def newton_step(mesh, material: MaterialPoint, state: State, constraint: Constra
     while True:
         E_step = gauss_strain(quad, u - state.u)
         try:
-            stress, tangent = material.trial(E_step)
+            if lazy:
+                stress, tangent = material.trial_stress(E_step), None
+            else:
+                stress, tangent = material.trial(E_step)
         except MaterialFailure as err:
             if last is None or halved >= s.backtracks:
                 extra = f" ({halved} halvings of the correction)" if halved else ""
@@ -329,19 +345,41 @@ def newton_step(mesh, material: MaterialPoint, state: State, constraint: Constra
             elif halved:  # a failed trial beyond: the radius stays here
                 cap, may_grow = min(cap, float(np.abs(E_step).max())), False
         halved = 0
-        trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
         f_ext = c.force(mu)
-        R = assemble_internal_force(quad, trial.stress, s.thickness) - f_ext
+        R = assemble_internal_force(quad, np.asarray(stress), s.thickness) - f_ext
         reactions = np.zeros(mesh.n_dofs)
         reactions[fixed] = R[fixed]
         ref = max(float(np.linalg.norm(f_ext + reactions)), s.atol)
         res = float(np.linalg.norm(R[free]))
         history.append(res)
+        scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
+
+        def converged(du):
+            return (res <= s.rtol * ref and np.linalg.norm(du[free]) <= max(s.utol * scale, uatol)
+                    and strain_converged(quad, E_step, du, s.strain_tol, uatol))
+
+        if lazy and np.isfinite(res) and res <= s.rtol * ref:
+            # the test with the last tangent's correction: the converged iterate's own
+            # tangent would serve only this test (module docstring, "Lazy tangents")
+            step = c.correction(K_last, R[free], u - state.u)
+            if step is not None and converged(step[0]):
+                trial = State(u.copy(), state.strain + E_step, np.asarray(stress),
+                              trial.tangent)
+                return result(True, trial, reactions, ref,
+                              f"converged in {iterations} iterations (tangent of the iterate "
+                              "before)", iterations, mu)
+        if lazy:
+            try:
+                tangent = material.trial_tangent()
+            except MaterialFailure as err:
+                return result(False, trial, reactions, ref, f"material failure: {err}",
+                              iterations, mu)
+        trial = State(u.copy(), state.strain + E_step, np.asarray(stress), np.asarray(tangent))
         if not (np.isfinite(res) and np.all(np.isfinite(trial.tangent))):
             return result(False, trial, reactions, ref, "non-finite stress or tangent",
                           iterations, mu)
-        step = c.correction(assemble_stiffness(quad, trial.tangent, s.thickness), R[free],
-                            u - state.u)
+        K_last = assemble_stiffness(quad, trial.tangent, s.thickness)
+        step = c.correction(K_last, R[free], u - state.u)
         if step is None:  # e.g. a softening point at its limit: a modified-Newton iteration
             step = c.correction(assemble_stiffness(quad, state.tangent, s.thickness), R[free],
                                 u - state.u)
@@ -350,9 +388,7 @@ def newton_step(mesh, material: MaterialPoint, state: State, constraint: Constra
             return result(False, trial, reactions, ref,
                           "singular tangent (the committed one too)", iterations, mu)
         du, dmu = step
-        scale = max(float(np.linalg.norm(u)), float(np.linalg.norm(u - state.u)))
-        if (res <= s.rtol * ref and np.linalg.norm(du[free]) <= max(s.utol * scale, uatol)
-                and strain_converged(quad, E_step, du, s.strain_tol, uatol)):
+        if converged(du):
             msg = f"converged in {iterations} iterations"
             if modified:
                 msg += f" ({modified} with the committed tangent: the trial one was singular)"
