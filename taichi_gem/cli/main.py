@@ -9,6 +9,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from pathlib import Path
+
+from taichi_gem.runtime import backend
 
 # name -> module; each module defines add_arguments(parser) and run(args) -> int
 COMMANDS = {
@@ -18,6 +21,12 @@ COMMANDS = {
     "plot": "taichi_gem.cli.plot",
     "example": "taichi_gem.cli.example",
 }
+
+
+# options that name what a command writes, checked before its work starts (a file that is
+# a folder, a folder that is a file, would otherwise be found after the computation)
+OUTPUT_FILES = {"rve": ("out", "tangent"), "pack": ("out",)}
+OUTPUT_FOLDERS = {"run": ("out",), "example": ("out",)}
 
 
 class UserError(Exception):
@@ -72,13 +81,32 @@ def _glue_negative_values(argv):
 def fill_backend_defaults(args) -> None:
     """``--arch`` / ``--precision`` not given: the backend this process already runs (a
     script or test that called ``taichi_gem.init`` and then ``main``), else cpu / float64."""
-    from taichi_gem.runtime import backend
-
-    rt = backend._runtime
+    rt = backend.current_runtime()
     if args.arch is None:
         args.arch = rt.arch if rt is not None else "cpu"
     if args.precision is None:
         args.precision = rt.precision if rt is not None else "float64"
+
+
+def check_outputs(args) -> None:
+    """One line, before the work, for an output file that is a folder or an output folder
+    that is a file (:data:`OUTPUT_FILES`, :data:`OUTPUT_FOLDERS`)."""
+    for dest in OUTPUT_FILES.get(args.command, ()):
+        value = getattr(args, dest, None)
+        if value and Path(value).is_dir():
+            raise UserError(f"--{dest} {value}: is a folder; give the file to write")
+    for dest in OUTPUT_FOLDERS.get(args.command, ()):
+        value = getattr(args, dest, None)
+        if value and Path(value).exists() and not Path(value).is_dir():
+            raise UserError(f"--{dest} {value}: is a file; give the folder to write into")
+
+
+def check_backend(args) -> None:
+    """Before the work: a backend that is not here is a one-line error (naming what is);
+    ``--arch gpu`` says on stderr which GPU backend it runs on."""
+    concrete = backend.resolve_arch(args.arch, args.precision)
+    if args.arch == "gpu":
+        print(f"taichi-gem {args.command}: --arch gpu: running on {concrete}", file=sys.stderr)
 
 
 def main(argv=None) -> int:
@@ -88,6 +116,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(_glue_negative_values(argv))
     fill_backend_defaults(args)
     try:
+        check_outputs(args)
+        check_backend(args)
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         print("taichi-gem: interrupted", file=sys.stderr)

@@ -3,14 +3,31 @@
 ``init(arch, precision)`` is the only place that calls ``ti.init``. It may be called
 again with the same arguments (a no-op); a different arch or precision after kernels
 ran is refused, since Taichi cannot switch backends under live data.
+
+A GPU backend that was asked for and is not on this machine is a one-line
+:class:`BackendUnavailable` naming what is available, never Taichi's silent fall-back to
+the CPU: the GPU backends are probed first in a child process (:func:`available_gpus`),
+since Taichi's own probe can end the process with a segmentation fault.
 """
 
 from __future__ import annotations
 
+import functools
+import os
+import subprocess
+import sys
 from dataclasses import dataclass
 
 ARCHS = ("cpu", "cuda", "vulkan", "metal", "gpu")
 PRECISIONS = ("float64", "float32")
+# the GPU backends --arch offers, in the order ``gpu`` tries them
+GPU_ARCHS = ("cuda", "vulkan", "metal")
+# GPU backends without float64 (init refuses float64 there rather than compute in float32)
+NO_FLOAT64 = ("vulkan", "metal")
+
+
+class BackendUnavailable(ValueError):
+    """A backend that was asked for and is not on this machine (one-line message)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +99,93 @@ def serial_launches(n_disks: int) -> bool:
     return runtime_info().on_cpu and n_disks < SERIAL_BELOW_DISKS
 
 
+# A child python asks Taichi which GPU backends it finds, one line "name 0|1" each.
+# Taichi 1.7.4 answers with its own probe (taichi.lang.misc.is_arch_supported, the test
+# ti.init itself makes); on a machine without a GPU that probe ends the process with a
+# segmentation fault for OpenGL, which ti.gpu tries, so it runs where a crash costs only
+# the child. OpenGL and GLES are not offered (--arch has cuda, vulkan, metal).
+PROBE_CODE = """
+import sys
+import taichi as ti
+from taichi.lang.misc import is_arch_supported
+for name in sys.argv[1:]:
+    print(name, int(bool(is_arch_supported(getattr(ti, name)))), flush=True)
+"""
+PROBE_TIMEOUT_S = 120.0  # a driver that hangs this long counts as absent
+
+
+def probe_archs(names) -> dict:
+    """Whether Taichi finds each GPU backend of ``names`` on this machine.
+
+    Each is probed in a child process (see :data:`PROBE_CODE`), so a probe that crashes
+    or hangs (a broken driver) loses only the child; that backend then counts as absent
+    and the rest are probed in a new child.
+
+    Returns
+    -------
+    dict
+        name -> bool, for every name given.
+    """
+    found, left = {}, list(names)
+    while left:
+        try:
+            proc = subprocess.run([sys.executable, "-c", PROBE_CODE, *left], capture_output=True,
+                                  timeout=PROBE_TIMEOUT_S)
+            out = proc.stdout
+        except subprocess.TimeoutExpired as exc:
+            out = exc.stdout or b""
+        for line in out.decode(errors="replace").splitlines():
+            words = line.split()
+            if len(words) == 2 and words[0] in left and words[1] in ("0", "1"):
+                found[words[0]] = words[1] == "1"
+        left = [n for n in left if n not in found]
+        if left:  # the child died (or hung) probing left[0]
+            found[left.pop(0)] = False
+    return found
+
+
+@functools.lru_cache(maxsize=None)
+def available_gpus() -> tuple:
+    """The backends of :data:`GPU_ARCHS` that Taichi finds here (probed once a process)."""
+    found = probe_archs(GPU_ARCHS)
+    return tuple(a for a in GPU_ARCHS if found[a])
+
+
+def _available_text() -> str:
+    return ", ".join(("cpu",) + available_gpus())
+
+
+def resolve_arch(arch: str, precision: str = "float64") -> str:
+    """The backend ``init`` will start for ``arch``: ``cpu`` or one of :data:`GPU_ARCHS`.
+
+    ``gpu`` is the first of :data:`GPU_ARCHS` that is here and has the precision.
+
+    Raises
+    ------
+    BackendUnavailable
+        One line: a GPU backend (or, for ``gpu``, any) that is not on this machine, with
+        what is; float64 asked of a backend without it.
+    """
+    if arch == "cpu":
+        return "cpu"
+    if arch != "gpu":
+        if arch not in available_gpus():
+            raise BackendUnavailable(f"arch {arch}: Taichi finds no {arch} device on this "
+                                     f"machine (available: {_available_text()})")
+        if arch in NO_FLOAT64 and precision == "float64":
+            raise BackendUnavailable(f"arch {arch}: precision float64 is not supported on "
+                                     f"{arch}; use precision float32")
+        return arch
+    if not available_gpus():
+        raise BackendUnavailable(f"arch gpu: Taichi finds no GPU backend on this machine (none "
+                                 f"of {', '.join(GPU_ARCHS)}; available: cpu)")
+    fits = [a for a in available_gpus() if not (precision == "float64" and a in NO_FLOAT64)]
+    if not fits:
+        raise BackendUnavailable(f"arch gpu: the GPU backends here ({', '.join(available_gpus())})"
+                                 " have no float64; use precision float32, or arch cpu")
+    return fits[0]
+
+
 def init(arch: str = "cpu", precision: str = "float64", *, quiet: bool = True,
          fast_math: bool = False) -> Runtime:
     """Initialise Taichi once for this process.
@@ -89,7 +193,8 @@ def init(arch: str = "cpu", precision: str = "float64", *, quiet: bool = True,
     Parameters
     ----------
     arch : {"cpu", "cuda", "vulkan", "metal", "gpu"}
-        Backend. ``gpu`` lets Taichi pick an available GPU backend.
+        Backend. ``gpu``: the first of cuda, vulkan, metal that is here and has the
+        precision (:func:`resolve_arch`); the one that ran is ``Runtime.resolved_arch``.
     precision : {"float64", "float32"}
         Default float type of every cell kernel. float64 is the default; float32 is an
         option whose error is measured in ``benchmarks/``.
@@ -107,6 +212,12 @@ def init(arch: str = "cpu", precision: str = "float64", *, quiet: bool = True,
     -------
     Runtime
         The arch and precision in force (also available as :func:`runtime_info`).
+
+    Raises
+    ------
+    BackendUnavailable
+        The backend is not on this machine, lacks the precision, or Taichi started
+        another one (``TI_ARCH`` in the environment): never a silent fall-back to the CPU.
     """
     global _runtime
     if arch not in ARCHS:
@@ -120,32 +231,35 @@ def init(arch: str = "cpu", precision: str = "float64", *, quiet: bool = True,
             f"taichi_gem already initialised with arch={_runtime.arch}, "
             f"precision={_runtime.precision}; cannot switch to {arch}/{precision}"
         )
+    concrete = resolve_arch(arch, precision)
     import taichi as ti
 
-    ti_arch = {
-        "cpu": ti.cpu,
-        "cuda": ti.cuda,
-        "vulkan": ti.vulkan,
-        "metal": ti.metal,
-        "gpu": ti.gpu,
-    }[arch]
     fp = ti.f64 if precision == "float64" else ti.f32
-    ti.init(
-        arch=ti_arch,
-        default_fp=fp,
-        default_ip=ti.i32,
-        random_seed=0,
-        fast_math=bool(fast_math),
-        offline_cache=True,
-        log_level=ti.WARN if quiet else ti.INFO,
-    )
+    try:
+        ti.init(
+            arch=getattr(ti, concrete),
+            enable_fallback=False,  # a backend asked for and absent is an error, not the CPU
+            default_fp=fp,
+            default_ip=ti.i32,
+            random_seed=0,
+            fast_math=bool(fast_math),
+            offline_cache=True,
+            log_level=ti.WARN if quiet else ti.INFO,
+        )
+    except RuntimeError as exc:
+        raise BackendUnavailable(f"arch {arch}: Taichi could not start {concrete} "
+                                 f"({' '.join(str(exc).split())})") from None
     resolved = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
-    if arch == "cpu" and resolved not in ("x64", "arm64"):
-        resolved = resolved
-    if precision == "float64" and resolved in ("metal", "vulkan"):
-        # These backends lack f64; fail loudly instead of silently computing in f32.
-        raise RuntimeError(f"precision float64 is not supported on {resolved}; use --precision float32")
+    if resolved != concrete and not (concrete == "cpu" and resolved in ("x64", "arm64")):
+        env = os.environ.get("TI_ARCH")
+        raise BackendUnavailable(f"arch {arch}: Taichi started {resolved} instead of {concrete}"
+                                 + (f" (the environment sets TI_ARCH={env})" if env else ""))
     _runtime = Runtime(arch=arch, precision=precision, resolved_arch=resolved)
+    return _runtime
+
+
+def current_runtime() -> Runtime | None:
+    """The runtime in force, or None before :func:`init`."""
     return _runtime
 
 
