@@ -403,7 +403,7 @@ def test_a_resumed_trial_log_from_before_new_columns_gets_them_as_nan(tmp_path):
     old_head = ",".join(("load_step",) + TRIAL_COLUMNS[:-2])
     path = tmp_path / "trials.csv"
     path.write_text(old_head + "\n" + "3," + ",".join(["1"] * (len(TRIAL_COLUMNS) - 2)) + "\n")
-    write = _trial_log(path, append=True)
+    _, write = _trial_log(path, append=True)
     write(4, {c: 2 for c in TRIAL_COLUMNS})
     head, rows = read_csv(path)
     assert head == ["load_step", *TRIAL_COLUMNS], head

@@ -18,6 +18,8 @@ to ``DIR/figures/``. Without ``--full`` the mesh is reduced to 4 x 1 elements (1
 points), about a minute on two cores.
 
 A run that was interrupted resumes from its checkpoint; a finished one is not run again.
+The example holds the lock of DIR (and each run that of its folder) while it runs: a
+second example into the same DIR is refused (:mod:`taichi_gem.io.lock`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import json
 import sys
 import tomllib
 from pathlib import Path
+
+from taichi_gem.io.lock import folder_lock
 
 EXAMPLES = ("biaxial", "bending")
 # a few minutes for three pressures; with few Gauss points a stalled cell is cheaper to
@@ -226,7 +230,8 @@ def run(args) -> int:
                 raise ValueError(f"{opt} is for the biaxial example only")
         taichi_gem.init(arch=args.arch, precision=args.precision)
         try:
-            folder = run_bending(out, full=args.full, progress=not args.no_progress)
+            with folder_lock(out, command="example bending"):
+                folder = run_bending(out, full=args.full, progress=not args.no_progress)
         except RuntimeError as exc:
             print(f"taichi-gem example: error: {exc}", file=sys.stderr)
             return 1
@@ -238,8 +243,9 @@ def run(args) -> int:
         raise ValueError(f"--disks must be >= 2, got {n_disks}")
     taichi_gem.init(arch=args.arch, precision=args.precision)
     try:
-        folders = run_biaxial(out, pressures, full=args.full, progress=not args.no_progress,
-                              n_disks=n_disks)
+        with folder_lock(out, command="example biaxial"):
+            folders = run_biaxial(out, pressures, full=args.full,
+                                  progress=not args.no_progress, n_disks=n_disks)
     except RuntimeError as exc:
         print(f"taichi-gem example: error: {exc}", file=sys.stderr)
         return 1

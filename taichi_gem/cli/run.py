@@ -87,10 +87,16 @@ def build_problem(scene) -> Problem:
             raise ValueError(f"{src}: [[displacement]] #{i + 1} set = {bc.set!r}: the mesh has "
                              f"no node set of that name (it has {sorted(mesh.node_sets)})")
     for ld in scene.loads:
+        n = [x for x in scene.loads if x.kind == ld.kind].index(ld) + 1
         if ld.set not in mesh.edge_sets:
-            n = [x for x in scene.loads if x.kind == ld.kind].index(ld) + 1
             raise ValueError(f"{src}: [[{ld.kind}]] #{n} set = {ld.set!r}: the mesh has no "
                              f"edge set of that name (it has {sorted(mesh.edge_sets)})")
+        inner = mesh.interior_edges(ld.set)
+        if inner.size:
+            raise ValueError(f"{src}: [[{ld.kind}]] #{n} set = {ld.set!r}: {inner.size} of the "
+                             f"{len(mesh.edge_sets[ld.set])} edges of physical group {ld.set!r} "
+                             "lie inside the mesh (shared by two elements); loads act on the "
+                             "boundary only")
     un = scene.path.unload
     if un is not None and not any(bc.set == un and bc.value_mm != 0 for bc in scene.displacements):
         raise ValueError(f"{src}: [path] unload = {un!r}: needs a [[displacement]] on that node "
@@ -205,49 +211,47 @@ def _write_histories(out: Path, problem, hist: History) -> None:
 
 
 # --------------------------------------------------------------------------- the run
-def _trial_log(path: Path, append: bool):
-    """A writer of ``trials.csv`` (``load_step`` + :data:`taichi_gem.coupling.fe2.TRIAL_COLUMNS`, one
-    row per cell trial, flushed at once: a log of the work, kept across --resume; the
-    rows of a run from before a column was added get it as nan)."""
+def _trial_log(path: Path, append: bool, keep: int | None = None):
+    """``trials.csv`` (``load_step`` + :data:`taichi_gem.coupling.fe2.TRIAL_COLUMNS`, one
+    row per cell trial, flushed at once: a log of the work, kept across --resume up to
+    the checkpoint's ``keep`` rows; the rows of a run from before a column was added get
+    it as nan). Returns the :class:`~taichi_gem.io.output.RowLog` and its writer."""
     from taichi_gem.coupling.fe2 import TRIAL_COLUMNS
+    from taichi_gem.io.output import RowLog
 
     head = ",".join(("load_step",) + TRIAL_COLUMNS)
-    if not (append and path.is_file()):
-        path.write_text(head + "\n")
-    else:
+    if append and path.is_file():
         old = path.read_text().splitlines()
         if old and old[0] != head and head.startswith(old[0] + ","):
             pad = ",nan" * (head.count(",") - old[0].count(","))
             path.write_text("\n".join([head] + [r + pad for r in old[1:] if r]) + "\n")
+    log = RowLog(path, head, resume=append, keep=keep)
 
     def write(step: int, rec: dict) -> None:
-        vals = [str(step)] + [f"{rec[c]:.6g}" if isinstance(rec[c], float) else str(rec[c])
-                              for c in TRIAL_COLUMNS]
-        with open(path, "a") as fh:
-            fh.write(",".join(vals) + "\n")
+        log.append([str(step)] + [f"{rec[c]:.6g}" if isinstance(rec[c], float) else str(rec[c])
+                                  for c in TRIAL_COLUMNS])
 
-    return write
+    return log, write
 
 
-def _substep_log(path: Path, append: bool, problem):
-    """A writer of ``substeps.csv``: one row per committed sub-step, written as it commits
+def _substep_log(path: Path, append: bool, problem, keep: int | None = None):
+    """``substeps.csv``: one row per committed sub-step, written as it commits
     (``load_step, load_factor``, :data:`SUBSTEP_COLUMNS`, then the mean displacement and
     summed reaction of every node set as in ``load_displacement.csv``): the path between
     the load steps, e.g. where path following took the load factor back. Kept across
-    --resume, like ``trials.csv``."""
+    --resume, like ``trials.csv``. Returns the RowLog and its writer."""
+    from taichi_gem.io.output import RowLog
+
     cols = ("load_step", "load_factor") + SUBSTEP_COLUMNS + load_columns(problem.sets)[2:]
-    if not (append and path.is_file()):
-        path.write_text(",".join(cols) + "\n")
+    log = RowLog(path, ",".join(cols), resume=append, keep=keep)
 
     def write(step: int, lam: float, res) -> None:
         row = _load_row(problem, step, lam, res.state.u, res.reactions)
         vals = row[:2] + [int(res.controlled), int(res.iterations),
                           float(res.residual), float(res.reference)] + row[2:]
-        with open(path, "a") as fh:
-            fh.write(",".join(repr(v) if isinstance(v, float) else str(v)
-                              for v in vals) + "\n")
+        log.append([repr(v) if isinstance(v, float) else str(v) for v in vals])
 
-    return write
+    return log, write
 
 
 def _load_set(scene) -> str | None:
@@ -272,7 +276,8 @@ class RunSummary:
 
 def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None,
               progress: bool | None = None, runtime=None) -> RunSummary:
-    """Run (or resume) a scene into the folder ``out`` (see the module docstring).
+    """Run (or resume) a scene into the folder ``out`` (see the module docstring), holding
+    the folder's lock (:func:`taichi_gem.io.lock.folder_lock`) all along.
 
     Parameters
     ----------
@@ -285,23 +290,40 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     progress : bool or None
         tqdm bar on stderr; None: only when stderr is a terminal.
     runtime : taichi_gem.runtime.backend.Runtime, optional
-        Recorded in ``run.json`` and the checkpoint.
+        Recorded in ``run.json`` and the checkpoint (default: the one in force); a
+        checkpoint of another precision or backend is not resumed.
 
     Returns
     -------
     RunSummary
         A coupled step that fails at the bisection floor gives status ``failed`` with the
         one-line reason (the last checkpoint is kept).
+
+    Raises
+    ------
+    taichi_gem.io.lock.FolderBusy
+        Another live run holds ``out``.
+    ValueError
+        A checkpoint of another scene, precision or backend with ``resume``; bad input.
     """
+    from taichi_gem.io.lock import folder_lock
+
+    with folder_lock(out, command=f"run {Path(scene.source).name}"):
+        return _run_scene_locked(scene, Path(out), resume, stop_after, progress, runtime)
+
+
+def _run_scene_locked(scene, out: Path, resume, stop_after, progress, runtime) -> RunSummary:
+    """:func:`run_scene` in the folder ``out``, whose lock this process holds."""
     from tqdm import tqdm
 
-    from taichi_gem.io.checkpoint import load_checkpoint, save_checkpoint
+    from taichi_gem.io.checkpoint import check_backend, load_checkpoint, save_checkpoint
     from taichi_gem.coupling.fe2 import CoupledError, advance, equilibrate_initial, step_record
+    from taichi_gem.runtime.backend import current_runtime
     from taichi_gem.io.output import SeriesWriter
     from taichi_gem.io.probes import cell_snapshot, nearest_gauss_point, write_snapshot
     from taichi_gem.coupling.unloading import UnloadingError, next_factor
 
-    out = Path(out)
+    runtime = runtime if runtime is not None else current_runtime()
     sv, rs = scene.solver, scene.run
     newton = dict(rtol=sv.rtol, utol=sv.utol, max_iter=sv.max_iter, backtracks=sv.backtracks,
                   max_strain_growth=sv.max_strain_growth, strain_tol=sv.strain_tol)
@@ -311,6 +333,8 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         if ck.meta.get("fingerprint") != scene.fingerprint:
             raise ValueError(f"{ckpt_path}: the checkpoint belongs to another scene (its mesh, "
                              "cells, loads or path differ); run without --resume")
+        if runtime is not None:
+            check_backend(ck, ckpt_path, runtime.precision, runtime.resolved_arch)
     problem = build_problem(scene)
     mesh, quad, material, loading = problem.mesh, problem.quad, problem.material, problem.loading
     factors = problem.factors
@@ -378,9 +402,11 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     last_write = [time.monotonic()]
     carried = [None]  # carry_substep: the first sub-step of the next load step (load factor)
     in_step = [ck.step + 1 if resume else 0]  # the load step the trials belong to
-    trials = _trial_log(out / "trials.csv", append=resume)
+    kept = ck.meta.get("log_rows", {}) if resume else {}  # rows the checkpoint had seen
+    trial_rows, trials = _trial_log(out / "trials.csv", resume, kept.get("trials"))
     material.trial_log = lambda rec: trials(in_step[0], rec)
-    substep_log = _substep_log(out / "substeps.csv", resume, problem)
+    substep_rows, substep_log = _substep_log(out / "substeps.csv", resume, problem,
+                                             kept.get("substeps"))
 
     def on_substep(k, subs):
         def record(f, res):
@@ -390,7 +416,9 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
 
     def checkpoint(k, lam, state, hist, partial=None):
         """The committed state after load step k, or (``partial``) inside load step k + 1."""
-        meta = dict(info) if carried[0] is None else dict(info, carry=carried[0])
+        meta = dict(info, log_rows={"trials": trial_rows.rows, "substeps": substep_rows.rows})
+        if carried[0] is not None:
+            meta["carry"] = carried[0]
         save_checkpoint(ckpt_path, step=k, load_factor=lam, state=state,
                         cells=material.state_dict(), history=hist.arrays(),
                         meta=meta if partial is None else dict(meta, partial=partial))

@@ -42,6 +42,7 @@ __all__ = [
     "gauss_fields",
     "project_to_nodes",
     "SeriesWriter",
+    "RowLog",
     "write_csv",
     "write_pvd",
 ]
@@ -135,6 +136,45 @@ def write_csv(path, header: Sequence[str], rows) -> None:
 
     text = ",".join(header) + "\n" + "".join(",".join(fmt(v) for v in r) + "\n" for r in rows)
     _atomic_write_text(Path(path), text)
+
+
+class RowLog:
+    """A CSV log written a row at a time, each row on the disk when ``append`` returns (a
+    killed run keeps the rows it wrote), e.g. ``trials.csv`` and ``substeps.csv``.
+
+    ``rows`` (the number of data rows) goes into each checkpoint; a run resumed from it
+    keeps that many rows and drops those written after it (the work it does again), so
+    the log of a resumed run has the rows of the run that was not interrupted.
+
+    Parameters
+    ----------
+    path : path
+    header : str
+        The column names, comma-separated (written to a new log).
+    resume : bool
+        Continue the file if it exists (else a new log, header only).
+    keep : int, optional
+        With ``resume``: keep this many data rows of the file (all if None, or if it has
+        fewer).
+    """
+
+    def __init__(self, path, header: str, *, resume: bool, keep: int | None = None):
+        self.path = Path(path)
+        if not (resume and self.path.is_file()):
+            self.path.write_text(header + "\n")
+            self.rows = 0
+            return
+        lines = [ln for ln in self.path.read_text().splitlines() if ln]
+        if keep is not None and keep < len(lines) - 1:
+            lines = lines[:1 + max(int(keep), 0)]
+            _atomic_write_text(self.path, "\n".join(lines) + "\n")
+        self.rows = max(len(lines) - 1, 0)
+
+    def append(self, values: Sequence[str]) -> None:
+        """Write one row (strings, joined by commas)."""
+        with open(self.path, "a") as fh:
+            fh.write(",".join(values) + "\n")
+        self.rows += 1
 
 
 def _vec3(a: np.ndarray) -> np.ndarray:

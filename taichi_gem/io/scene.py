@@ -60,7 +60,34 @@ __all__ = [
 # --------------------------------------------------------------------------- specs
 @dataclass(frozen=True)
 class RunSpec:
-    """``[run]``: output cadence (optional table)."""
+    """``[run]``: output cadence (optional table).
+
+    Attributes
+    ----------
+    title : str
+        Label of the progress bar and of the figures (empty: the scene's file name).
+    output_every : int
+        Write the field series every that many load steps (and step 0 and the last).
+    checkpoint_every : int
+        Write the checkpoint every that many load steps (and at the last, and at
+        ``--stop-after``).
+    checkpoint_minutes : float
+        Inside a load step, also checkpoint a committed sub-step once this many minutes
+        have passed since the last checkpoint (0: every committed sub-step), so a killed
+        run loses at most the sub-step it was in.
+    gauss_output : bool
+        Also write the Gauss-point series ``gauss.pvd``.
+    figures : bool
+        At the end of the run, write the PNGs of ``figures/``.
+    render_steps : tuple of int
+        Load steps whose fields and probe cells are rendered (-1: the last written step;
+        empty: the last written step).
+    magnify : float
+        Displacement magnification of the deformed-mesh renders.
+    render_fields : tuple of str
+        Gauss-point fields drawn on the deformed mesh: ``eps_vol``, ``dev_strain``,
+        ``dev_stress``, ``mean_stress``.
+    """
 
     title: str = ""
     output_every: int = 1
@@ -75,7 +102,17 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class ProbeSpec:
-    """``[[probe]]``: a Gauss point (the nearest to x_mm, y_mm) whose cell is saved."""
+    """``[[probe]]``: a Gauss point (the nearest to x_mm, y_mm) whose cell is saved.
+
+    Attributes
+    ----------
+    name : str
+        The probe's name: its cell is saved at every written step to
+        ``probes/<name>/step_NNNNN.npz`` and rendered. Probes do not change the results.
+    x_mm, y_mm : float
+        A position in the reference configuration; the probe is the Gauss point nearest
+        to it.
+    """
 
     name: str
     x_mm: float
@@ -84,7 +121,23 @@ class ProbeSpec:
 
 @dataclass(frozen=True)
 class MeshSpec:
-    """``[mesh]``: a structured rectangle or a Gmsh file of 4-node quads."""
+    """``[mesh]``: a structured rectangle or a Gmsh file of 4-node quads.
+
+    Attributes
+    ----------
+    kind : str
+        ``"rectangle"`` (the keys below) or ``"gmsh"`` (``file``).
+    width_mm, height_mm : float
+        Rectangle: the specimen's size. It names the node and edge sets ``left``,
+        ``right``, ``bottom``, ``top``.
+    nx, ny : int
+        Rectangle: elements along x and y.
+    origin_mm : tuple of float
+        Rectangle: its lower-left corner.
+    file : Path
+        Gmsh: a ``.msh`` file of 4-node quads; its physical groups become node and edge
+        sets.
+    """
 
     kind: str
     width_mm: float = 0.0
@@ -97,7 +150,54 @@ class MeshSpec:
 
 @dataclass(frozen=True)
 class CellSpec:
-    """``[cells]``: the periodic cell at every Gauss point and its contact law."""
+    """``[cells]``: the periodic cell at every Gauss point and its contact law.
+
+    Attributes
+    ----------
+    packing : str
+        ``"default"`` (the shipped 200-disk cell at 0.2 MPa, ``taichi_gem/data/rve200.csv``),
+        ``"hexagonal"`` (the ``hex_*`` keys), or a packing CSV. The same cell is copied to
+        every Gauss point.
+    path : Path or None
+        The packing CSV resolved against the scene's folder (not a key).
+    cell_mm : tuple of float or None
+        Cell lengths [L1, L2] for a packing CSV without a ``# cell`` line, or overriding it.
+    hex_nx, hex_ny : int
+        Hexagonal cell: disks per row and rows (touching disks; rows even, for periodicity).
+    hex_radius_mm : float
+        Hexagonal cell: the disks' radius.
+    kn_N_per_mm, kt_N_per_mm : float
+        Normal and tangential contact springs (per 1 mm of thickness; paper (A.2)).
+    phi_deg : float
+        Friction angle (A.4).
+    cn_MPa, ct_MPa : float
+        Bond strengths (A.6); a bond's force limit is c times 2 r_min times 1 mm.
+    bonds : str
+        ``"none"``; ``"initial"``: bond every touching pair of the equilibrated cell (it keeps
+        its prestress); ``"initial_stress_free"``: the overlap at bonding is the bond's zero
+        (a stress-free bonded cell).
+    bond_spread : float
+        Bond strengths times random factors uniform in [1 - s, 1 + s].
+    seed : int
+        Seed of those random factors.
+    tol_eq : float
+        Cell equilibrium (40): every disk's out-of-balance force below this fraction of the
+        cell's mean contact force.
+    tol_stall : float
+        A cell whose Newton iteration stalls or runs out of iterations is still accepted
+        (flagged, counted as ``loose_cell_solves`` in ``run.json``) when its largest disk
+        residual is below this fraction of its mean contact force; ``tol_stall = tol_eq``
+        turns that off.
+    max_newton : int
+        Newton iterations per cell solve.
+    pcg_rtol : float
+        Relative tolerance of the inner Krylov solve of each cell Newton iteration.
+    tangent_rtol : float
+        Relative tolerance of the tangent's three condensation solves.
+    tangent_lu : bool
+        A cell whose condensation solves miss ``tangent_rtol`` gets its tangent from a sparse
+        LU of its Jacobian where that has the smaller residual.
+    """
 
     packing: str
     path: Path | None = None
@@ -123,7 +223,60 @@ class CellSpec:
 
 @dataclass(frozen=True)
 class SolverSpec:
-    """``[solver]``: macro Newton and bisection (optional table)."""
+    """``[solver]``: macro Newton and bisection (optional table).
+
+    Every retry mechanism is on by default with one set of values for every scene; one
+    that a run never needs costs it nothing.
+
+    Attributes
+    ----------
+    rtol : float
+        Macro Newton tolerance on the residual, as a fraction of the reference force.
+    utol : float
+        Macro Newton tolerance on the correction, as a fraction of the displacement.
+    max_iter : int
+        Newton iterations per sub-step.
+    grow : float
+        A converged sub-step lets the next one grow by this factor.
+    max_bisections : int
+        The bisection floor: a sub-step may not be shorter than the load step over
+        2^max_bisections.
+    initial_imbalance : float
+        At step 0, the largest out-of-balance force of u = 0 under the step-0 loads, as a
+        fraction of the reference force; above it the run stops (a missing confining load).
+    rescue_restarts : int
+        The rescue at the bisection floor, second stage: equilibrium restarts per cell.
+    rescue_substeps : int
+        The rescue at the bisection floor, first stage: cell sub-steps.
+    rescue_tol_stall : float
+        The rescue's last stage: a stalled cell is accepted out of balance ("flows") when no
+        disk's residual exceeds this fraction of its mean contact force, and the run says so
+        (``flowed_cells``, ``max_flow_residual`` in ``run.json``); 0 off, else above
+        ``[cells] tol_stall``.
+    cell_substeps : int
+        A cell that fails its whole step strain is solved again alone in up to that many
+        sub-steps, in every trial; 1 off.
+    cell_restarts : int
+        Equilibrium restarts per cell in every trial (at the finest cell sub-step).
+    backtracks : int
+        When the cells fail at a corrected Newton iterate, the correction is halved up to
+        that many times before the sub-step fails.
+    max_strain_growth : float
+        The strain trust region: a Newton correction is shortened before its trial so that
+        no Gauss point's step strain exceeds that many times the predictor's largest (the
+        radius widens while iterates on it succeed); 0 off.
+    strain_tol : float
+        A local convergence test beside ``rtol`` and ``utol``: the next correction may
+        change no Gauss point's strain by more than this fraction of the sub-step's largest
+        step strain; 0 off.
+    path_following : int
+        A sub-step that fails at the bisection floor is taken under indirect displacement
+        control of the Gauss point that softened most, up to that many sub-steps per load
+        step, before the rescue; 0 off.
+    carry_substep : bool
+        A load step starts with the sub-step length the step before would have tried next
+        (kept in the checkpoint).
+    """
 
     rtol: float = 1e-6
     utol: float = 1e-6
@@ -152,6 +305,22 @@ class PathSpec:
     (``|R| <= zero_load_tol |R_peak|``), in steps of at most ``|last waypoint| /
     unload_steps`` (default: the last segment's step count, i.e. the loading increment):
     unloading to zero load under displacement control (see :mod:`taichi_gem.coupling.unloading`).
+
+    Attributes
+    ----------
+    waypoints : tuple of float
+        Load factors after the start at 0, e.g. ``[1.0, 0.0]`` for loading and unloading.
+    steps : int or list of int
+        Load steps per segment: one number for every segment, or one per waypoint.
+    unload : str or None
+        A node set with a non-zero ``[[displacement]]``: after the last waypoint, unload
+        until the reaction on it is zero.
+    unload_steps : int
+        Unloading steps are at most ``|last waypoint| / unload_steps`` of the load factor
+        (default: the last segment's step count, the loading increment).
+    zero_load_tol : float
+        Unloading ends when the reaction on ``unload`` is at most this fraction of the one
+        at the last waypoint.
     """
 
     waypoints: tuple
@@ -173,7 +342,18 @@ class PathSpec:
 
 @dataclass(frozen=True)
 class DisplacementBC:
-    """``[[displacement]]``: u_component = load factor x value_mm on a node set."""
+    """``[[displacement]]``: u_component = load factor x value_mm on a node set.
+
+    Attributes
+    ----------
+    set : str
+        The node set.
+    component : int
+        The prescribed component, ``"x"`` or ``"y"`` in the file (0 or 1 here).
+    value_mm : float
+        The displacement at load factor 1 (it always follows the load factor; 0 is a
+        support).
+    """
 
     set: str
     component: int
@@ -188,6 +368,20 @@ class EdgeLoad:
     (traction vector on the body); ``follow`` is ``path`` (times the load factor) or
     ``constant`` (full value from step 0). A cell traction is ``Sigma0 n`` with Sigma0
     the mean initial stress of the cells, always constant.
+
+    Attributes
+    ----------
+    kind : str
+        ``"pressure"``, ``"traction"`` or ``"cell_traction"`` (the table; not a key).
+    set : str
+        The edge set.
+    p_MPa : float
+        Pressure: normal, > 0 pushes inward.
+    t_MPa : tuple of float
+        Traction: the vector [tx, ty] on the body.
+    follow : str
+        ``"path"``: times the load factor; ``"constant"``: in full from step 0 (a confining
+        pressure). No default: say which.
     """
 
     kind: str
@@ -240,7 +434,7 @@ class _Table:
         self.data, self.used = data, set()
 
     def fail(self, key, value, problem, unit=""):
-        where = self.name + (f" {key} = {_show(value)}{' ' + unit if unit else ''}"
+        where = self.name + (f" {_key(key)} = {_show(value)}{' ' + unit if unit else ''}"
                                     if key is not None else "")
         raise ValueError(f"{self.source}: {where}: {problem}")
 
@@ -264,6 +458,12 @@ class _Table:
         if extra:
             allowed = ", ".join(sorted(self.used))
             self.fail(extra[0], self.data[extra[0]], f"unknown key (allowed: {allowed})")
+
+
+def _key(k) -> str:
+    """A key as written in TOML: bare if it can be, else quoted (one line whatever it holds)."""
+    k = str(k)
+    return k if k and k.isascii() and k.replace("_", "").replace("-", "").isalnum() else repr(k)
 
 
 def _show(v):
@@ -400,6 +600,9 @@ def _cells(source, data, base: Path) -> CellSpec:
     if cell_mm is not None and path is None:
         t.fail("cell_mm", cell_mm, "only for a packing CSV (it sets or overrides the '# cell' "
                "line)", "mm")
+    if path is not None and cell_mm is None and not _has_cell_line(path):
+        t.fail("packing", packing, "the file has no '# cell L1 L2' line; give the cell "
+               "lengths as [cells] cell_mm = [L1, L2] (mm)")
     hx = dict(hex_nx=4, hex_ny=4, hex_radius_mm=0.5)
     if hexagonal:
         hx = dict(
@@ -442,6 +645,21 @@ def _cells(source, data, base: Path) -> CellSpec:
         t.fail("bonds", spec.bonds, "needs a bond strength: cn_MPa or ct_MPa > 0")
     t.done()
     return spec
+
+
+def _has_cell_line(path: Path) -> bool:
+    """Whether a packing CSV has the ``# cell L1 L2`` line the packing reader needs unless
+    ``cell_mm`` is given (its form is the reader's to check); True if it cannot be read
+    here (the reader says why)."""
+    try:
+        text = path.read_bytes().decode("utf-8-sig", errors="replace")
+    except OSError:
+        return True
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith("#") and line[1:].split()[:1] == ["cell"]:
+            return True
+    return False
 
 
 def _solver(source, data) -> SolverSpec:
@@ -617,11 +835,16 @@ def load_scene(path) -> Scene:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ValueError(f"{path}: cannot read the scene ({exc.strerror or exc})") from None
     try:
+        text = raw.decode("utf-8-sig")  # a byte-order mark (spreadsheets write one) is skipped
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    except (tomllib.TOMLDecodeError, RecursionError) as exc:
+        why = " ".join(str(exc).split()) if str(exc) else "nested too deeply"
+        raise ValueError(f"{path}: not valid TOML: {why}") from None
     return parse_scene(data, str(path), path.resolve().parent)

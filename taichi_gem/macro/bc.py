@@ -224,8 +224,20 @@ def edge_forces(mesh, load: Union[Traction, Pressure], thickness: float = 1.0) -
     -------
     (n_dofs,) array
         N.
+
+    Raises
+    ------
+    ValueError
+        An edge that two elements share: a surface load acts on the boundary, and inside
+        the mesh its outward normal and the side it acts from are undefined.
     """
     edges = mesh.edges(load.edges)
+    inner = mesh.interior_edges(edges)
+    if inner.size:
+        name = repr(load.edges) if isinstance(load.edges, str) else "of the load"
+        raise ValueError(f"edge set {name}: {inner.size} of its {len(edges)} edges lie inside "
+                         f"the mesh (edge {edges[inner[0]].tolist()} is shared by two "
+                         "elements); a pressure or traction acts on the boundary only")
     xa, xb = mesh.nodes[edges[:, 0]], mesh.nodes[edges[:, 1]]  # (k, 2)
     d = xb - xa
     length = np.hypot(d[:, 0], d[:, 1])

@@ -14,6 +14,9 @@ Conventions (see ``docs/macro.md``):
 
 from __future__ import annotations
 
+import contextlib
+import io
+import sys
 import types
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +24,7 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["Mesh", "rectangle", "read_mesh", "signed_areas"]
+__all__ = ["Mesh", "rectangle", "read_mesh", "signed_areas", "edge_uses"]
 
 
 def _frozen_sets(sets: Mapping[str, np.ndarray] | None, width: int | None) -> Mapping:
@@ -146,6 +149,18 @@ class Mesh:
             return self.edge_sets[edge_set]
         return np.asarray(edge_set, dtype=np.int64).reshape(-1, 2)
 
+    def interior_edges(self, edge_set: str | np.ndarray) -> np.ndarray:
+        """Indices into an edge set of its edges that two elements share (an interior line,
+        where no load acts from outside); empty for a set on the boundary.
+
+        Examples
+        --------
+        >>> m = rectangle(2.0, 1.0, 2, 1)
+        >>> m.interior_edges("bottom").tolist(), m.interior_edges([[1, 4]]).tolist()
+        ([], [0])
+        """
+        return np.flatnonzero(edge_uses(self.elements, self.n_nodes, self.edges(edge_set)) > 1)
+
     def nodes_of(self, node_set: str | np.ndarray) -> np.ndarray:
         """The node ids of a named node set (or the array itself)."""
         if isinstance(node_set, str):
@@ -203,6 +218,28 @@ def rectangle(
     return Mesh(nodes, elements, node_sets=chains, edge_sets=edge_sets)
 
 
+def edge_uses(elements: np.ndarray, n_nodes: int, edges: np.ndarray) -> np.ndarray:
+    """How many elements have each edge, in either orientation.
+
+    Parameters
+    ----------
+    elements : (m, 4) int array
+    n_nodes : int
+    edges : (k, 2) int array
+        Node pairs.
+
+    Returns
+    -------
+    (k,) int array
+        1 on the boundary, 2 inside the mesh, 0 for a pair that is no element edge.
+    """
+    a, b = elements.ravel(), np.roll(elements, -1, axis=1).ravel()
+    keys = np.sort(np.minimum(a, b) * n_nodes + np.maximum(a, b))
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    q = e.min(axis=1) * n_nodes + e.max(axis=1)
+    return np.searchsorted(keys, q, side="right") - np.searchsorted(keys, q, side="left")
+
+
 def _oriented(elements: np.ndarray, n_nodes: int, edges: np.ndarray, name: str) -> np.ndarray:
     """Flip each edge ``(a, b)`` so that it matches a counter-clockwise element edge."""
     a, b = elements, np.roll(elements, -1, axis=1)
@@ -252,6 +289,26 @@ def _cell_dim(cell_type: str) -> int:
     return 3
 
 
+def _meshio_read(path: Path):
+    """``meshio.read``, its own messages held back: on a file it cannot read, meshio prints
+    a line per format it tried and exits (``sys.exit(1)``); the one line is then ours. On
+    success what it printed (warnings) is passed on to stderr."""
+    import meshio  # imported here: `import taichi_gem.macro` stays light
+
+    said = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            m = meshio.read(path)
+    except (Exception, SystemExit) as err:  # meshio raises many kinds, and sys.exit(1)
+        text = " ".join(str(err).split()) if not isinstance(err, SystemExit) else ""
+        raise ValueError(
+            f"cannot read mesh file {path}: {text or 'not a mesh format meshio knows'}"
+        ) from None
+    if said.getvalue().strip():
+        sys.stderr.write(said.getvalue())
+    return m
+
+
 def read_mesh(path: str | Path) -> Mesh:
     """Read a Q4 mesh with meshio (typically a Gmsh ``.msh`` file).
 
@@ -276,18 +333,10 @@ def read_mesh(path: str | Path) -> Mesh:
     ValueError
         One line naming the file, if it cannot be read or holds no 4-node quadrilaterals.
     """
-    import meshio  # imported here: `import taichi_gem.macro` stays light
-
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"cannot read mesh file {path}: no such file")
-    try:
-        m = meshio.read(path)
-    except (Exception, SystemExit) as err:  # meshio raises many kinds, and sys.exit(1)
-        text = " ".join(str(err).split()) if not isinstance(err, SystemExit) else ""
-        raise ValueError(
-            f"cannot read mesh file {path}: {text or 'not a mesh format meshio knows'}"
-        ) from None
+    m = _meshio_read(path)
     quad_blocks = [i for i, c in enumerate(m.cells) if c.type == "quad"]
     if not quad_blocks:
         types_ = sorted({c.type for c in m.cells})
