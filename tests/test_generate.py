@@ -235,7 +235,7 @@ def test_bad_subcell_arguments(lam, aspect, match):
 
 def test_unconverged_packing_is_refused(ti_runtime):
     with pytest.raises(gen.ConvergenceError, match="not done.*FIRE iterations"):
-        gen.generate(30, P, KN, seed=1, max_iter=50)
+        gen.generate(30, P, KN, seed=1, max_iter=50, **STOP)
 
 
 def test_grading_sampling_reproduces_the_median(tmp_path):

@@ -7,14 +7,15 @@ Examples::
     taichi-gem pack --n 200 --sizes grading.csv --out rve.csv
 
 The packing is written with ``write_packing`` (``# cell L1 L2``, ``# key value`` metadata,
-then ``x,y,r`` in mm); the report goes to stdout and a progress bar to stderr. The same
-arguments give a byte-identical file.
+then ``x,y,r`` in mm); the report goes to stdout and a progress bar to stderr (when it is a
+terminal). The same arguments give a byte-identical file.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 
 def add_arguments(parser) -> None:
@@ -51,18 +52,33 @@ def add_arguments(parser) -> None:
     tol.add_argument("--max-iter", type=int, default=300_000, help="FIRE iterations per cell (default 300000)")
     tol.add_argument("--max-attempts", type=int, default=200,
                      help="re-jamming attempts per cell (default 200)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar (there is none when stderr is not a terminal)")
+
+
+def _check_out(out) -> None:
+    """The output file can be written: not a folder, no file where a folder must be."""
+    path = Path(out)
+    if path.is_dir():
+        raise ValueError(f"--out {out} is a folder; give the packing file's name")
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"--out {out}: {parent} is a file, not a folder")
 
 
 def _validate(args) -> None:
     """One-line ValueErrors for bad flag combinations and values (before Taichi starts)."""
+    from taichi_gem.packing.generate import MAX_DISKS, MAX_ITERATIONS
+
     if not args.out:
         raise ValueError("--out FILE is required")
+    _check_out(args.out)
     if (args.n is None) == (args.source is None):
         raise ValueError("give exactly one of --n N (new packing) or --from FILE (sub-cell)")
     if args.n is not None:
-        if args.n < 2:
-            raise ValueError(f"--n must be >= 2, got {args.n}")
+        if not 2 <= args.n <= MAX_DISKS:
+            raise ValueError(f"--n must be >= 2 and <= {MAX_DISKS} (the kernels' 32-bit "
+                             f"indices), got {args.n}")
         if args.lam is not None:
             raise ValueError("--lambda needs --from FILE (it cuts a sub-cell)")
     else:
@@ -89,6 +105,9 @@ def _validate(args) -> None:
             raise ValueError(f"--{flag.replace('_', '-')} must be positive, got {getattr(args, flag):g}")
     if args.max_iter < 1 or args.max_attempts < 1:
         raise ValueError("--max-iter and --max-attempts must be >= 1")
+    if args.max_iter > MAX_ITERATIONS:
+        raise ValueError(f"--max-iter must be <= {MAX_ITERATIONS} (32-bit iteration counts), "
+                         f"got {args.max_iter}")
 
 
 def run(args) -> int:
@@ -101,7 +120,8 @@ def run(args) -> int:
 
     common = dict(tol_pressure=args.tol_pressure, tol_force=args.tol_force,
                   tol_shear=args.tol_shear, tol_aspect=args.tol_aspect, max_iter=args.max_iter,
-                  max_attempts=args.max_attempts, progress=not args.no_progress)
+                  max_attempts=args.max_attempts,
+                  progress=sys.stderr.isatty() and not args.no_progress)
     # read the inputs before Taichi starts, so that a bad file fails fast
     if args.source is not None:
         reference = read_packing(args.source, cell=args.cell)

@@ -15,7 +15,8 @@ what carries p (a solver recomputes N = kn * (r_i + r_j - |l|) from the file).
 
 Units: mm, N, MPa. Public API: :func:`generate`, :func:`generate_batch`, :func:`subcell`,
 :func:`subcell_batch`, :func:`cut_window`, :func:`window_lengths`, :func:`measure`,
-:func:`find_contacts`, :func:`default_packing_path`, :func:`reference_packing_path`;
+:func:`find_contacts`, :func:`default_packing_path`, :func:`reference_packing_path`,
+:func:`mean_overlap`, :func:`jammed_lengths`, :func:`check_reachable`;
 :class:`PackingSpec`, :class:`SubcellSpec`, :class:`PackingReport`, :class:`FireSettings`,
 :class:`ConvergenceError`. See docs/packing.md for the algorithm and the definitions of the
 reported quantities.
@@ -37,6 +38,28 @@ from taichi_gem.packing.disks import Packing, PackingError
 
 #: disks with fewer contacts than this are rattlers (2D, frictionless: a stable disk needs 3)
 RATTLER_CONTACTS = 3
+
+#: the estimate of :func:`mean_overlap`: coordination number z of the contacts over all
+#: disks (the isostatic 2 d = 4 of frictionless disks, which jammed packings reach from
+#: above: the shipped ones have 4.3, rattlers included fewer) and solid fraction phi (random
+#: close packing of polydisperse disks; the shipped packings have 0.85)
+OVERLAP_COORDINATION = 4.0
+OVERLAP_SOLID_FRACTION = 0.85
+
+#: a pressure whose mean overlap (:func:`mean_overlap`) exceeds this fraction of the
+#: smallest radius is refused: the largest contact forces of a jammed packing are 3-5 times
+#: the mean, so their overlaps would reach the smallest disks' radii, and disks that deep in
+#: each other no longer touch at points (the contact law and the branch-vector stress (34)
+#: are small-overlap models); no FIRE search can end in such a packing
+MAX_OVERLAP_FRACTION = 0.25
+
+#: the largest number of disks of one packing: the kernels index disks and neighbour-table
+#: entries (96 per disk, twice that after an overflow) with 32-bit integers, which
+#: 2^31 / 96 = 2.2e7 disks exhaust
+MAX_DISKS = 10_000_000
+
+#: the largest FIRE iteration budget (the kernels count iterations in 32-bit integers)
+MAX_ITERATIONS = 2**31 - 1
 
 
 class ConvergenceError(PackingError):
@@ -171,6 +194,9 @@ class PackingSpec:
     def __post_init__(self):
         if isinstance(self.n, bool) or int(self.n) != self.n or self.n < 2:
             raise ValueError(f"n must be an integer >= 2, got {self.n!r}")
+        if self.n > MAX_DISKS:
+            raise ValueError(f"n must be <= {MAX_DISKS} disks (32-bit indices of the kernels' "
+                             f"neighbour table), got {self.n}")
         object.__setattr__(self, "n", int(self.n))
         object.__setattr__(self, "pressure", _check_positive("pressure", self.pressure, " (MPa)"))
         object.__setattr__(self, "kn", _check_positive("kn", self.kn, " (N/mm)"))
@@ -481,6 +507,108 @@ class _CellInit:
     anneal: bool = False
 
 
+def mean_overlap(r, pressure: float, kn: float) -> float:
+    """Mean contact overlap (mm) that disks of radii ``r`` need to carry ``pressure``.
+
+    From the homogenised stress (34), p = -(Sigma11 + Sigma22)/2 = (1/2A) sum_c N_c |l_c|
+    over the M = z n / 2 contacts of n disks at coordination z, with |l_c| ~ 2 <r> and
+    A = pi n <r^2> t / phi at solid fraction phi: p = z phi <r> N / (2 pi <r^2> t), so
+
+        delta = N / kn = 2 pi <r^2> t p / (z phi <r> kn)
+
+    with z = :data:`OVERLAP_COORDINATION`, phi = :data:`OVERLAP_SOLID_FRACTION`, t = 1 mm.
+    Measured on packings of this generator the mean force is within 20 % of it (0.81 N
+    against 0.78 N at p = 1 MPa, z = 4.8; 0.194 N against 0.19-0.23 N for rve200).
+
+    Parameters
+    ----------
+    r : (n,) array
+        Radii, mm.
+    pressure : float
+        p, MPa.
+    kn : float
+        Normal stiffness per 1 mm of thickness, N/mm.
+
+    >>> round(mean_overlap([0.5, 0.5], 0.2, 50.0), 6)  # equal disks: 2 pi r p / (z phi kn)
+    0.003696
+    """
+    r = np.asarray(r, dtype=np.float64)
+    z, phi = OVERLAP_COORDINATION, OVERLAP_SOLID_FRACTION
+    return float(2.0 * math.pi * np.mean(r**2) * pressure / (z * phi * np.mean(r) * kn))
+
+
+def jammed_lengths(r, aspect: float) -> np.ndarray:
+    """(L1, L2), mm: the cell of disks ``r`` at solid fraction :data:`OVERLAP_SOLID_FRACTION`
+    with L2 = aspect L1 (what :func:`generate` ends near)."""
+    area = math.pi * float(np.sum(np.asarray(r, dtype=np.float64) ** 2)) / OVERLAP_SOLID_FRACTION
+    L1 = math.sqrt(area / aspect)
+    return np.array([L1, aspect * L1])
+
+
+def check_reachable(r, L, pressure: float, kn: float, eps: float, tol: float) -> None:
+    """Refuse, before any iteration, a packing that no relaxation can end in.
+
+    Parameters
+    ----------
+    r : (n,) array
+        Radii, mm.
+    L : (2,) array
+        The cell lengths it will have near the end, mm (:func:`jammed_lengths`, or a
+        sub-cell's window).
+    pressure, kn : float
+        p (MPa) and the normal stiffness (N/mm).
+    eps : float
+        Unit roundoff of the kernels' precision (positions are fractions of L).
+    tol : float
+        The tighter of the stress and force-balance tolerances.
+
+    Raises
+    ------
+    ValueError
+        (1) A cell side shorter than the largest diameter (a disk would overlap its own
+        periodic image). (2) The mean overlap for p (:func:`mean_overlap`) above
+        :data:`MAX_OVERLAP_FRACTION` of the smallest radius. (3) A mean overlap below what
+        the precision resolves: a disk's position is a fraction of the cell in steps of
+        eps L, so overlaps, forces and the stress cannot be balanced finer than
+        eps L / delta, and a stopping tolerance below that is never met.
+    """
+    r = np.asarray(r, dtype=np.float64)
+    _check_width(r, L)
+    delta = mean_overlap(r, pressure, kn)
+    _check_overlap(r, delta, pressure, kn)
+    _check_resolution(L, delta, pressure, kn, eps, tol)
+
+
+def _check_width(r, L) -> None:
+    dmax = 2.0 * float(r.max())
+    if float(np.min(L)) < dmax:
+        raise ValueError(
+            f"the cell would be {float(L[0]):.3g} x {float(L[1]):.3g} mm, narrower than its "
+            f"largest disk ({dmax:.3g} mm): a disk would overlap its own periodic image "
+            "(more disks, or an aspect nearer 1)")
+
+
+def _check_overlap(r, delta, pressure, kn) -> None:
+    limit = MAX_OVERLAP_FRACTION * float(r.min())
+    if delta > limit:
+        raise ValueError(
+            f"pressure {pressure:g} MPa needs a mean contact overlap of {delta:.3g} mm at kn = "
+            f"{kn:g} N/mm, above the limit {MAX_OVERLAP_FRACTION:g} x the smallest radius = "
+            f"{limit:.3g} mm: no packing of these disks carries it (largest p: "
+            f"{pressure * limit / delta:.3g} MPa)")
+
+
+def _check_resolution(L, delta, pressure, kn, eps, tol) -> None:
+    step = eps * float(np.max(L))
+    if step > tol * delta:
+        raise ValueError(
+            f"pressure {pressure:g} MPa needs a mean contact overlap of {delta:.3g} mm at kn = "
+            f"{kn:g} N/mm, which positions in a {float(np.max(L)):.3g} mm cell resolve only to "
+            f"{step:.3g} mm in this precision: a relative {step / delta:.2g}, above the stopping "
+            f"tolerance {tol:g} (smallest p: {pressure * step / (tol * delta):.3g} MPa; or "
+            f"tolerances >= {step / delta:.2g})")
+
+
 def _random_placement(r, aspect, phi0, rng, attempts=50):
     """Random sequential placement of disks (largest first) at solid fraction ``phi0``.
 
@@ -754,6 +882,13 @@ class _Batch:
         return out
 
 
+def _precision_eps() -> float:
+    """Unit roundoff of the kernels' float type (the runtime's precision)."""
+    from taichi_gem.runtime.backend import runtime_info
+
+    return float(np.finfo(runtime_info().np_float).eps)
+
+
 def _default_mode():
     from taichi_gem.runtime.backend import runtime_info
 
@@ -783,6 +918,9 @@ class _Criteria:
                 raise ValueError(f"{name} must be positive (math.inf: no limit), got {v}")
         if int(self.max_iter) < 1 or int(self.max_attempts) < 1:
             raise ValueError("max_iter and max_attempts must be >= 1")
+        if int(self.max_iter) > MAX_ITERATIONS:
+            raise ValueError(f"max_iter must be <= {MAX_ITERATIONS} (the kernels count FIRE "
+                             f"iterations in 32-bit integers), got {self.max_iter}")
 
     def balanced(self, rep) -> bool:
         return rep is not None and rep.accepts(self.tol_pressure, self.tol_force)
@@ -819,6 +957,12 @@ def _relax(cells: Sequence[_CellInit], crit: _Criteria, settings: FireSettings, 
     mode = mode or _default_mode()
     if mode not in ("cells", "flat"):
         raise ValueError(f"mode must be 'cells' or 'flat', got {mode!r}")
+    eps = _precision_eps()
+    for cell in cells:
+        # a sub-cell keeps about its window; a new packing ends near the jammed lengths
+        L = cell.L if cell.anneal else jammed_lengths(cell.r, cell.aspect)
+        check_reachable(cell.r, L, cell.pressure, cell.kn, eps,
+                        min(crit.tol_pressure, crit.tol_force))
     nbr_cap, bin_cap = 32, 32
     bar = None
     if progress:
