@@ -9,6 +9,7 @@ meaning in its dataclass's docstring, or when modules import each other in a cyc
 from __future__ import annotations
 
 import ast
+import re
 import importlib.util
 import sys
 from pathlib import Path
@@ -91,3 +92,24 @@ def test_the_tools_import_no_taichi_module_they_describe():
     imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     imported |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     assert not any(str(m).startswith("taichi") for m in imported), imported
+
+
+OUTPUT_FOLDERS = ("examples/out/",)  # written by the programs, not in the repository
+
+
+def test_files_the_docs_cite_exist():
+    """Every repository path a hand-written page names (``taichi_gem/...``, ``tests/...``,
+    ``benchmarks/...``, ``examples/...``, ``docs/...``) exists; the generated pages quote
+    the code's own docstrings and are checked above."""
+    pages = [ROOT / "README.md", ROOT / "CHANGELOG.md"] + sorted(
+        p for p in (ROOT / "docs").rglob("*.md")
+        if p.name not in ("scene_keys.md", "architecture.md"))
+    pattern = re.compile(r"(?<![\w/.-])((?:taichi_gem|tests|benchmarks|examples|docs)/[\w./-]*[\w/])")
+    missing = []
+    for page in pages:
+        text = page.read_text(encoding="utf-8")
+        for m in pattern.finditer(text):
+            glob = text[m.end():m.end() + 2].startswith("*") and text[m.end():m.end() + 2] != "**"
+            if not (glob or m.group(1).startswith(OUTPUT_FOLDERS) or (ROOT / m.group(1)).exists()):
+                missing.append(f"{page.relative_to(ROOT)}: {m.group(1)}")
+    assert missing == [], "pages cite files that do not exist: " + "; ".join(missing)
