@@ -1,4 +1,4 @@
-"""The ``taichi-gem`` command: subcommands, each in its own ``cmd_*`` module.
+"""The ``taichi-gem`` command: subcommands, each in its own module (``taichi_gem.cli.run``, ...).
 
 Every subcommand takes ``--arch``; user errors print one line ``taichi-gem: error: ...``
 to stderr and exit with status 2, never a traceback.
