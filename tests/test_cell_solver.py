@@ -588,7 +588,7 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime, monkey
     """The pseudo-dynamic fallback (taichi_gem/cell/relax.py): every disk of the converged
     200-disk cell shaken by up to 0.2 % of its radius (below its contact overlaps; residual
     2.3x the mean contact force; FIRE settles 7 of 8 such shakes within 3000 steps, 5 of 8
-    at 0.3 %, 2 of 8 at 0.5 %: docs/cell_solver.md);
+    at 0.3 %, 2 of 8 at 0.5 %: docs/decisions/fire-mass-floor.md);
     FIRE brings the largest residual below 1e-3 of the mean contact force, the Newton
     iteration then reaches tol_eq; the result is the same bitwise alone and in a batch
     with a different cell, and with the FIRE steps run by the host loop or in chunks of

@@ -189,7 +189,7 @@ def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
     compressed frictionless to S11 = S22 = -p within 2e-3), the deviator is positive under
     compression, and the peak deviator rises with the confining pressure (paper Fig. 10;
     measured 0.625 and 0.737 MPa, 0.410 at 0.2 MPa, on an AMD EPYC; 0.687, 0.769 and
-    0.585 on an Intel Xeon with fast_math on, docs/examples.md)."""
+    0.585 on an Intel Xeon with fast_math on, docs/decisions/biaxial-example-cells.md)."""
     from taichi_gem.cli.example import run_biaxial
     from taichi_gem.pictures.figures import specimen_curves
 

@@ -79,10 +79,9 @@ def test_indicators(study):
     names = res["models"]
     for t, ref in enumerate(res["reference_model"]):
         assert Sdim[t, names.index(ref)] == 0.0
-    if not all(reached[:, 0]):
-        pytest.xfail("A100 did not reach |xi| = 0.003: the cell solver stalls on the "
-                     "1600-disk cell (see docs/validation.md); Sigma_dim then refers to "
-                     f"{res['reference_model'][-1]}")
+    assert all(reached[:, 0]), (
+        "A100 did not reach |xi| = 0.003 (the 1600-disk reference cell stalled); "
+        f"Sigma_dim then refers to {res['reference_model'][-1]}")
     assert np.all(Sdim[:, 0] == 0.0)
     assert math.isfinite(Siso[-1, 0]) and Siso[-1, 0] < 0.05
 

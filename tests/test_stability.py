@@ -277,7 +277,7 @@ def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
     step fails, the first half converges, and the cell ends in equilibrium along an
     increasing path ending at 1, with no restart and fewer breaks (Xeon: path 0.5, 0.75,
     1, 38 broken; EPYC: 0.5, 1, 64 -- the second half converged at once, through more of
-    the cascade; uniform 4 to 64 sub-steps gave 31-37, docs/cell_solver.md). The bending
+    the cascade; uniform 4 to 64 sub-steps gave 31-37, docs/decisions/cell-substeps.md). The bending
     cell comes from the shared helper below."""
     dE = 1e-3 * np.array([[1.0, 0.3], [0.3, -0.2]])
     b = _bend200_batch(1, SolverSettings(tol_eq=1e-8))
@@ -561,7 +561,7 @@ def test_float32_on_a_long_path_tracks_float64(tmp_path):
     """The 200-disk frictional cell, 40 steps of 2.5e-4 under E_V (to 1 %), in float32
     at tol 1e-4 and in float64 at tol 1e-8 (separate processes: Taichi's precision is
     per process). Float32 must converge at every step and its stress path stay within
-    5e-3 of the float64 one (of max |S11|; measured 2.9e-3, against 3.5e-4 for float64 at
+    5e-3 of the float64 one (of max |S11|; measured 1.4e-3, against 3.5e-4 for float64 at
     the same loose tolerance: the slip history of a frictional cell amplifies the 7-digit
     rounding, without a drift: the error is not larger at the end than midway)."""
     from taichi_gem.packing.generate import default_packing_path
