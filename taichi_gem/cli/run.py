@@ -1,10 +1,12 @@
 """Run a two-scale (FE2) scene: macro FEM with one granular cell per Gauss point.
 
-``taichi-gem run SCENE.toml [--out DIR] [--resume] [--stop-after N]`` writes into DIR
+``taichi-gem run SCENE.toml [--out DIR] [--resume] [--stop-after N] [--workers N
+[--ray-address ADDR]]`` writes into DIR
 (default ``out/<scene name>``): ``fields.pvd`` and ``gauss.pvd`` time series for ParaView,
 ``load_displacement.csv``, ``reactions.csv``, ``convergence.csv``, ``checkpoint.npz``,
 ``run.json`` and a copy of the scene. ``--resume`` continues from the checkpoint to the same
-result as an uninterrupted run. See ``docs/fe2.md``.
+result as an uninterrupted run; ``--workers N`` shards the cells over N Ray actors, to the
+same result (``docs/distributed.md``). See ``docs/fe2.md``.
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ def add_arguments(p):
                    help="stop (with a checkpoint) after N load steps of this invocation")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar on stderr (default: one tqdm line, updated per step)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="shard the cells over N Ray actors (a local Ray cluster, or the one "
+                        "at --ray-address; needs pip install 'taichi-gem[distributed]'; "
+                        "docs/distributed.md): the same result")
+    p.add_argument("--ray-address", metavar="ADDR",
+                   help="join the Ray cluster at ADDR (host:port, or auto) with --workers N")
 
 
 # --------------------------------------------------------------------------- problem
@@ -65,8 +73,9 @@ def _packing(spec):
     return read_packing(spec.path, cell=spec.cell_mm)
 
 
-def build_problem(scene) -> Problem:
-    """Mesh, cells (prepared: equilibrated, bonded) and loads of a scene.
+def build_problem(scene, workers=None) -> Problem:
+    """Mesh, cells (prepared: equilibrated, bonded) and loads of a scene; the cells in the
+    Ray actors of ``workers`` (a :class:`taichi_gem.coupling.shards.Workers`) if given.
 
     Raises
     ------
@@ -113,7 +122,7 @@ def build_problem(scene) -> Problem:
                           bond_spread=cs.bond_spread, seed=cs.seed,
                           rescue_restarts=scene.solver.rescue_restarts,
                           rescue_substeps=scene.solver.rescue_substeps,
-                          rescue_tol_stall=scene.solver.rescue_tol_stall)
+                          rescue_tol_stall=scene.solver.rescue_tol_stall, workers=workers)
     sigma0 = material.stress0.mean(axis=0)
 
     def loading(lam: float):
@@ -275,7 +284,7 @@ class RunSummary:
 
 
 def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None,
-              progress: bool | None = None, runtime=None) -> RunSummary:
+              progress: bool | None = None, runtime=None, workers=None) -> RunSummary:
     """Run (or resume) a scene into the folder ``out`` (see the module docstring), holding
     the folder's lock (:func:`taichi_gem.io.lock.folder_lock`) all along.
 
@@ -292,6 +301,9 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
     runtime : taichi_gem.runtime.backend.Runtime, optional
         Recorded in ``run.json`` and the checkpoint (default: the one in force); a
         checkpoint of another precision or backend is not resumed.
+    workers : taichi_gem.coupling.shards.Workers, optional
+        Shard the cells over its Ray actors (the same result; a checkpoint of any number of
+        workers resumes with any other).
 
     Returns
     -------
@@ -305,14 +317,52 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         Another live run holds ``out``.
     ValueError
         A checkpoint of another scene, precision or backend with ``resume``; bad input.
+    taichi_gem.coupling.shards.WorkerLost
+        A worker died: one line naming it and the last checkpoint (``run.json`` says
+        ``failed``).
     """
     from taichi_gem.io.lock import folder_lock
 
     with folder_lock(out, command=f"run {Path(scene.source).name}"):
-        return _run_scene_locked(scene, Path(out), resume, stop_after, progress, runtime)
+        if workers is None:
+            return _run_scene_locked(scene, Path(out), resume, stop_after, progress, runtime)
+        from taichi_gem.coupling.shards import WorkerLost  # the optional dependency ray
+
+        try:
+            return _run_scene_locked(scene, Path(out), resume, stop_after, progress, runtime,
+                                     workers)
+        except WorkerLost as exc:
+            msg = f"{exc}; {_resume_note(Path(out))}"
+            _mark_failed(Path(out), msg)
+            raise WorkerLost(msg) from None
 
 
-def _run_scene_locked(scene, out: Path, resume, stop_after, progress, runtime) -> RunSummary:
+def _resume_note(out: Path) -> str:
+    """Where a run cut short (a worker lost) goes on from: its last checkpoint."""
+    from taichi_gem.io.checkpoint import load_checkpoint
+
+    path = out / "checkpoint.npz"
+    if not path.is_file():
+        return "no checkpoint was written yet: run it again"
+    ck = load_checkpoint(path)
+    at = (f"inside load step {ck.step + 1}" if ck.meta.get("partial")
+          else f"after load step {ck.step}")
+    return f"the last checkpoint is {path} ({at}): continue with --resume (any --workers)"
+
+
+def _mark_failed(out: Path, msg: str) -> None:
+    """``run.json`` (if written) says ``failed``, with ``msg``."""
+    path = out / "run.json"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    doc.update(status="failed", message=msg, updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+
+
+def _run_scene_locked(scene, out: Path, resume, stop_after, progress, runtime,
+                      workers=None) -> RunSummary:
     """:func:`run_scene` in the folder ``out``, whose lock this process holds."""
     from tqdm import tqdm
 
@@ -320,7 +370,7 @@ def _run_scene_locked(scene, out: Path, resume, stop_after, progress, runtime) -
     from taichi_gem.coupling.fe2 import CoupledError, advance, equilibrate_initial, step_record
     from taichi_gem.runtime.backend import current_runtime
     from taichi_gem.io.output import SeriesWriter
-    from taichi_gem.io.probes import cell_snapshot, nearest_gauss_point, write_snapshot
+    from taichi_gem.io.probes import nearest_gauss_point, write_snapshot
     from taichi_gem.coupling.unloading import UnloadingError, next_factor
 
     runtime = runtime if runtime is not None else current_runtime()
@@ -335,7 +385,7 @@ def _run_scene_locked(scene, out: Path, resume, stop_after, progress, runtime) -
                              "cells, loads or path differ); run without --resume")
         if runtime is not None:
             check_backend(ck, ckpt_path, runtime.precision, runtime.resolved_arch)
-    problem = build_problem(scene)
+    problem = build_problem(scene, workers)
     mesh, quad, material, loading = problem.mesh, problem.quad, problem.material, problem.loading
     factors = problem.factors
     unload = scene.path.unload
@@ -350,6 +400,8 @@ def _run_scene_locked(scene, out: Path, resume, stop_after, progress, runtime) -
                        for k, g in probes.items()},
             "title": rs.title, "render_steps": list(rs.render_steps), "magnify": rs.magnify,
             "render_fields": list(rs.render_fields), "load_set": _load_set(scene)}
+    if workers is not None:
+        info["workers"] = workers.n
     top_y = any(bc.set == "top" and bc.component == 1 and bc.value_mm != 0
                 for bc in scene.displacements)
     if top_y and all(s_ in mesh.node_sets for s_ in ("top", "bottom", "left", "right")):
@@ -395,7 +447,7 @@ def _run_scene_locked(scene, out: Path, resume, stop_after, progress, runtime) -
             hist.written = list(writer.steps)
             for name, g in probes.items():
                 write_snapshot(out / "probes" / name / f"step_{k:05d}.npz",
-                               cell_snapshot(material.batch, g), gp=g, step=k, load_factor=lam)
+                               material.cell_snapshot(g), gp=g, step=k, load_factor=lam)
         _write_histories(out, problem, hist)
         return last
 
@@ -565,9 +617,15 @@ def run(args) -> int:
         raise ValueError(f"--stop-after must be >= 1, got {args.stop_after}")
     out = Path(args.out) if args.out else Path("out") / Path(args.scene).stem
     rt = taichi_gem.init(arch=args.arch, precision=args.precision)
-    summary = run_scene(scene, out, resume=args.resume, stop_after=args.stop_after,
-                        progress=not args.no_progress, runtime=rt)
-    head = (f"run: {Path(args.scene).name}: arch={rt.resolved_arch} precision={rt.precision}; ")
+    workers = _workers(args)
+    try:
+        summary = run_scene(scene, out, resume=args.resume, stop_after=args.stop_after,
+                            progress=not args.no_progress, runtime=rt, workers=workers)
+    finally:
+        if workers is not None:
+            workers.close()
+    head = (f"run: {Path(args.scene).name}: arch={rt.resolved_arch} precision={rt.precision}"
+            + (f" workers={workers.n}" if workers is not None else "") + "; ")
     if summary.status == "failed":
         print(f"taichi-gem run: error: {summary.message}", file=sys.stderr)
         return 1
@@ -578,6 +636,24 @@ def run(args) -> int:
     print(head + f"{summary.steps_done} load steps to load factor {summary.load_factor:.6g}; "
           f"wrote {out}" + (f"; pictures in {figs}" if figs.is_dir() else "") + _flow_note(out))
     return 0
+
+
+def _workers(args):
+    """The pool of ``--workers N`` (on ``--ray-address ADDR``), or None; nothing starts
+    before the cells are built."""
+    if args.workers is None:
+        if args.ray_address is not None:
+            raise ValueError("--ray-address needs --workers N (the actors to start on that "
+                             "cluster)")
+        return None
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    try:
+        from taichi_gem.coupling.shards import Workers  # the optional dependency ray
+    except ImportError as exc:
+        raise ValueError(f"--workers needs Ray ({exc}): pip install 'taichi-gem[distributed]'") \
+            from None
+    return Workers(args.workers, args.ray_address)
 
 
 def _flow_note(out: Path) -> str:

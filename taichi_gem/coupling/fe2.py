@@ -49,10 +49,13 @@ from taichi_gem.cell import solver as cell_solver
 from taichi_gem.cell.batch import CellBatch
 from taichi_gem.cell.contacts import voigt_to_tensor
 from taichi_gem.cell.tangent import consistent_tangent
+from taichi_gem.io.probes import cell_snapshot
 
 __all__ = [
     "CellMaterial",
     "CellStats",
+    "solve_batch",
+    "batch_tangent",
     "CoupledError",
     "StressTraction",
     "StepRecord",
@@ -182,6 +185,20 @@ TRIAL_COLUMNS = ("trial", "wall_s", "max_step_strain", "ok", "failed_cells",
 TANGENT_FALLBACK_RELRES = 1e-3
 
 
+def solve_batch(batch, dE, give_up=None):
+    """Equilibrium of every cell of ``batch`` under the step strain ``dE`` ((2, 2) or
+    (C, 2, 2) tensor components), from its committed state; ``give_up`` as in
+    :func:`taichi_gem.cell.solver.solve_step`. Returns its ``StepReport``."""
+    return cell_solver.solve_step(batch, dE, give_up=give_up)
+
+
+def batch_tangent(batch) -> np.ndarray:
+    """(C, 3, 3) consistent tangent of the converged trial of ``batch``, MPa
+    (:func:`taichi_gem.cell.tangent.consistent_tangent`; sets ``batch.err_np``,
+    ``tangent_direct`` and ``tangent_relres``)."""
+    return consistent_tangent(batch)
+
+
 class CellMaterial:
     """The macro :class:`~macro.MaterialPoint` protocol over a batch of cells.
 
@@ -248,7 +265,7 @@ class CellMaterial:
         self._trial_tangent: np.ndarray | None = None
         self.committed_tangent: np.ndarray | None = None
         if prepare:
-            rep = cell_solver.solve_step(batch, np.zeros((2, 2)))
+            rep = self.solve_cells(np.zeros((2, 2)))
             if not rep.all_converged:
                 bad = np.flatnonzero(~rep.converged)
                 raise ValueError(
@@ -328,7 +345,7 @@ class CellMaterial:
         self.stats.trials += 1
         t0 = time.perf_counter()
         self._last_tangent_s = 0.0
-        rep = cell_solver.solve_step(b, voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
+        rep = self.solve_cells(voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
         t1 = time.perf_counter()
         self.stats.solve_s += t1 - t0
         self.last_report = rep
@@ -340,7 +357,7 @@ class CellMaterial:
             self.stats.last_failure = self._failure_message(rep, E_step)
             raise MaterialFailure(self.stats.last_failure)
         stress = b.stress_voigt()
-        tangent = consistent_tangent(b)
+        tangent = self.cells_tangent()
         self._last_tangent_s = time.perf_counter() - t1
         self.stats.tangent_s += self._last_tangent_s
         if np.any(b.err_np & ERR_KRYLOV):
@@ -363,6 +380,21 @@ class CellMaterial:
             raise MaterialFailure(self.stats.last_failure)
         self._trial_stress, self._trial_tangent = stress, tangent
         return stress, tangent
+
+    def solve_cells(self, dE, give_up=None):
+        """The cells' equilibrium under the step strain ``dE`` (:func:`solve_batch`); the
+        one place a trial solves them (:class:`~taichi_gem.coupling.shards.ShardedMaterial`
+        fans it out to its workers)."""
+        return solve_batch(self.batch, dE, give_up=give_up)
+
+    def cells_tangent(self) -> np.ndarray:
+        """(n_gp, 3, 3) consistent tangent of the cells' converged trial, MPa
+        (:func:`batch_tangent`)."""
+        return batch_tangent(self.batch)
+
+    def cell_snapshot(self, gp: int) -> dict:
+        """The state of the cell of Gauss point ``gp`` (:func:`taichi_gem.io.probes.cell_snapshot`)."""
+        return cell_snapshot(self.batch, gp)
 
     def commit(self) -> None:
         """Commit every cell's last trial (records broken bonds)."""
@@ -489,7 +521,7 @@ class CellMaterial:
 def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
                bond_spread: float = 0.0, seed: int = 0,
                rescue_restarts: int = 10, rescue_substeps: int = 8,
-               rescue_tol_stall: float = 0.0) -> CellMaterial:
+               rescue_tol_stall: float = 0.0, workers=None) -> CellMaterial:
     """Build the batch of one cell per Gauss point and prepare it (equilibrate, bond).
 
     Parameters
@@ -513,6 +545,10 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
     rescue_tol_stall : float
         :attr:`CellMaterial.rescue_restarts`, ``rescue_substeps``, ``rescue_tol_stall``
         (granted at the bisection floor).
+    workers : taichi_gem.coupling.shards.Workers, optional
+        Where the cells live: None, in this process (a ``CellBatch``); a pool of Ray
+        workers, sharded over them (its ``batch`` and ``material``: a ``ShardedMaterial``,
+        the same numbers).
 
     Returns
     -------
@@ -529,10 +565,12 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
     want_bonds = bonds != "none"
     if want_bonds and not params.cohesive:
         raise ValueError("bonds requested but the bond strengths cn_MPa and ct_MPa are both 0")
-    batch = CellBatch(list(packings), params, settings, bonds=want_bonds or None)
+    new_batch, new_material = ((CellBatch, CellMaterial) if workers is None
+                               else (workers.batch, workers.material))
+    batch = new_batch(list(packings), params, settings, bonds=want_bonds or None)
     rescue = dict(rescue_restarts=rescue_restarts, rescue_substeps=rescue_substeps,
                   rescue_tol_stall=rescue_tol_stall)
-    material = CellMaterial(batch, prepare=True, **rescue)
+    material = new_material(batch, prepare=True, **rescue)
     if want_bonds:
         factors = None
         if bond_spread > 0:
@@ -540,7 +578,7 @@ def make_cells(packings, n_gp: int, params, settings, *, bonds: str = "none",
             factors = rng.uniform(1 - bond_spread, 1 + bond_spread, batch.n * batch.M)
         batch.bond_initial_contacts(factors=factors,
                                     zero_at_bonding=(bonds == "initial_stress_free"))
-        material = CellMaterial(batch, prepare=True, **rescue)
+        material = new_material(batch, prepare=True, **rescue)
     return material
 
 
