@@ -53,17 +53,27 @@ def bonded_block():
     return parse_scene(bonded_block_data(), "bonded_block.toml", EXAMPLES)
 
 
-def reduced_biaxial(tmp_path):
-    """The example's reduced biaxial at 0.2 MPa (1 x 2 elements, 64-disk cells), 4 load
-    steps to 0.8 % instead of 12 to 2.4 %."""
-    from taichi_gem.cli.example import biaxial_scene
+@pytest.fixture(scope="module")
+def rve64(ti_runtime, tmp_path_factory):
+    """The reduced biaxial example's cell: 64 disks generated from seed 1 at 0.2 MPa."""
     from taichi_gem.packing import generate
     from taichi_gem.packing.disks import write_packing
 
     pk, _ = generate.generate(64, 0.2, 50.0, seed=1)
-    write_packing(tmp_path / "rve64.csv", pk)
-    data = biaxial_scene(0.2, str(tmp_path / "rve64.csv"), False, size=(1, 2, 4))
+    path = tmp_path_factory.mktemp("rve64") / "rve64.csv"
+    write_packing(path, pk)
+    return path
+
+
+def reduced_biaxial(packing, steps=4, cells=None, solver=None):
+    """The example's reduced biaxial at 0.2 MPa (1 x 2 elements, 64-disk cells), ``steps``
+    load steps to 0.2 % each instead of 12 to 2.4 % (``cells``, ``solver``: keys changed)."""
+    from taichi_gem.cli.example import biaxial_scene
+
+    data = biaxial_scene(0.2, str(packing), False, size=(1, 2, steps))
     data["run"]["figures"] = False
+    data["cells"].update(cells or {})
+    data["solver"].update(solver or {})
     return parse_scene(data, "biaxial (reduced)", Path.cwd())
 
 
@@ -110,8 +120,9 @@ def assert_same_run(a: Path, b: Path, resumed: bool = False) -> None:
 # ------------------------------------------------------------------ the state layout
 def test_a_state_split_over_shards_merges_back_to_the_same_arrays(ti_runtime):
     """Three ragged cells (16, 24 and 16 disks), bonded and sheared so that bonds broke:
-    the batch's state split into shards (0) and (1, 2), loaded into batches of those cells
-    and taken back, merges into the batch's state array for array, the crack log included."""
+    the batch's state split into shards (0) and (1, 2) and loaded into batches of those
+    cells gives them the batch's contacts and stresses, and taken back merges into the
+    batch's state array for array, the crack log included."""
     from taichi_gem.cell.batch import CellBatch
     from taichi_gem.cell.params import ContactParams
     from taichi_gem.coupling.fe2 import solve_batch
@@ -131,6 +142,11 @@ def test_a_state_split_over_shards_merges_back_to_the_same_arrays(ti_runtime):
     subs = [CellBatch(packs[a:b], params, bonds=True) for a, b in ranges]
     for sub, part in zip(subs, parts):
         sub.load_state(part)
+    # the shards' contacts are the batch's (partner disks and mates renumbered right)
+    stress = np.concatenate([sub.stress_voigt() for sub in subs])
+    assert np.array_equal(stress, whole.stress_voigt()), (stress, whole.stress_voigt())
+    counts = np.concatenate([sub.contact_counts() for sub in subs])
+    assert np.array_equal(counts, whole.contact_counts()), counts
     back = merged_states([sub.state_dict() for sub in subs], [sub.nd_np for sub in subs])
     assert sorted(back) == sorted(state)
     for k in state:
@@ -156,15 +172,39 @@ def test_two_workers_give_the_bonded_block_of_one_process(pair, bonded_alone, tm
     assert info["workers"] == 2 and info["status"] == "finished", info
 
 
-def test_two_workers_give_the_reduced_biaxial_of_one_process(pair, tmp_path):
+def test_two_workers_give_the_reduced_biaxial_of_one_process(pair, rve64, tmp_path):
     from taichi_gem.cli.run import run_scene
 
-    scene = reduced_biaxial(tmp_path)
+    scene = reduced_biaxial(rve64)
     assert run_scene(scene, tmp_path / "one").status == "finished"
     assert run_scene(scene, tmp_path / "two", workers=pair).status == "finished"
     _, rows = read_table(tmp_path / "one" / "trials.csv")
     assert len(rows) >= 8, rows  # several Newton iterations per load step
     assert_same_run(tmp_path / "one", tmp_path / "two")
+    info = json.loads((tmp_path / "two" / "run.json").read_text())
+    assert info["trials_stopped_per_worker"] == 0, info
+
+
+def test_failed_trials_give_the_rows_and_the_failure_of_one_process(pair, rve64, tmp_path):
+    """Cells allowed 3 Newton iterations fail (and sub-step) in both workers until the run
+    fails at its bisection floor: the same trial rows (failed cells, abandoned ones, the
+    first failed Gauss point) and the same one-line failure as one process, and run.json
+    counts the failed trials in which the workers may have stopped apart."""
+    from taichi_gem.cli.run import run_scene
+
+    scene = reduced_biaxial(rve64, steps=2, cells={"max_newton": 3},
+                            solver={"max_bisections": 1, "path_following": 0,
+                                    "rescue_restarts": 0, "rescue_substeps": 1})
+    one = run_scene(scene, tmp_path / "one")
+    two = run_scene(scene, tmp_path / "two", workers=pair)
+    assert one.status == two.status == "failed", (one, two)
+    assert two.message == one.message and "did not reach equilibrium" in one.message, (one, two)
+    head, rows = read_table(tmp_path / "one" / "trials.csv")
+    assert any(r[head.index("ok")] == "0" and r[head.index("abandoned_cells")] != "0"
+               for r in rows), rows
+    assert read_table(tmp_path / "two" / "trials.csv") == (head, rows)
+    info = json.loads((tmp_path / "two" / "run.json").read_text())
+    assert info["status"] == "failed" and info["trials_stopped_per_worker"] >= 1, info
 
 
 # ------------------------------------------------------------------ checkpoints, faults

@@ -329,12 +329,14 @@ def run_scene(scene, out, *, resume: bool = False, stop_after: int | None = None
         from taichi_gem.coupling.shards import WorkerLost  # the optional dependency ray
 
         try:
-            return _run_scene_locked(scene, Path(out), resume, stop_after, progress, runtime,
-                                     workers)
+            summary = _run_scene_locked(scene, Path(out), resume, stop_after, progress,
+                                        runtime, workers)
         except WorkerLost as exc:
             msg = f"{exc}; {_resume_note(Path(out))}"
-            _mark_failed(Path(out), msg)
+            _update_status(Path(out), status="failed", message=msg)
             raise WorkerLost(msg) from None
+        _update_status(Path(out), trials_stopped_per_worker=workers.last_batch.stopped_apart)
+        return summary
 
 
 def _resume_note(out: Path) -> str:
@@ -350,14 +352,17 @@ def _resume_note(out: Path) -> str:
     return f"the last checkpoint is {path} ({at}): continue with --resume (any --workers)"
 
 
-def _mark_failed(out: Path, msg: str) -> None:
-    """``run.json`` (if written) says ``failed``, with ``msg``."""
+def _update_status(out: Path, **keys) -> None:
+    """``run.json`` (if written) with ``keys`` set: ``status`` and ``message`` of a run
+    whose worker died; ``trials_stopped_per_worker``, the failed trials of a sharded run
+    whose workers may have stopped apart (``ShardedBatch.stopped_apart``,
+    docs/distributed.md)."""
     path = out / "run.json"
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return
-    doc.update(status="failed", message=msg, updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    doc.update(keys, updated=time.strftime("%Y-%m-%dT%H:%M:%S"))
     path.write_text(json.dumps(doc, indent=2) + "\n")
 
 
@@ -630,11 +635,12 @@ def run(args) -> int:
         print(f"taichi-gem run: error: {summary.message}", file=sys.stderr)
         return 1
     if summary.status == "stopped":
-        print(head + summary.message + f"; wrote {out}" + _flow_note(out))
+        print(head + summary.message + f"; wrote {out}" + _flow_note(out) + _shard_note(out))
         return 0
     figs = out / "figures"
     print(head + f"{summary.steps_done} load steps to load factor {summary.load_factor:.6g}; "
-          f"wrote {out}" + (f"; pictures in {figs}" if figs.is_dir() else "") + _flow_note(out))
+          f"wrote {out}" + (f"; pictures in {figs}" if figs.is_dir() else "") + _flow_note(out)
+          + _shard_note(out))
     return 0
 
 
@@ -654,6 +660,20 @@ def _workers(args):
         raise ValueError(f"--workers needs Ray ({exc}): pip install 'taichi-gem[distributed]'") \
             from None
     return Workers(args.workers, args.ray_address)
+
+
+def _shard_note(out: Path) -> str:
+    """What a sharded run may owe to its workers stopping a failed trial apart ('' if
+    nothing; docs/distributed.md)."""
+    try:
+        n = int(json.loads((out / "run.json").read_text()).get("trials_stopped_per_worker", 0))
+    except (OSError, ValueError):
+        return ""
+    if not n:
+        return ""
+    return (f"; in {n} failed trials the workers may have stopped apart: the result may differ "
+            "in its last bits from the single-process run (run.json trials_stopped_per_worker, "
+            "docs/distributed.md)")
 
 
 def _flow_note(out: Path) -> str:

@@ -265,16 +265,21 @@ class CellShard:
 
     def solve(self, dE, give_up):
         """:func:`~taichi_gem.coupling.fe2.solve_batch` under ``dE`` (C_k, 2, 2): the
-        report as a dict of its fields, and the (C_k, 3) Voigt stress."""
+        report as a dict of its fields, the (C_k, 3) Voigt stress, and the seconds it took."""
+        t0 = time.perf_counter()
         rep = solve_batch(self.batch, dE, give_up=give_up)
-        return dataclasses.asdict(rep), self.batch.stress_voigt()
+        stress = self.batch.stress_voigt()
+        return dataclasses.asdict(rep), stress, time.perf_counter() - t0
 
     def tangent(self):
-        """The (C_k, 3, 3) consistent tangent, the error bits, and which cells' tangents
-        went to the direct solve and the relative residuals of their condensation solves."""
+        """The (C_k, 3, 3) consistent tangent, the error bits, which cells' tangents went
+        to the direct solve, the relative residuals of their condensation solves, and the
+        seconds it took."""
+        t0 = time.perf_counter()
         C = batch_tangent(self.batch)
         b = self.batch
-        return C, b.err_np.copy(), np.asarray(b.tangent_direct), np.asarray(b.tangent_relres)
+        return (C, b.err_np.copy(), np.asarray(b.tangent_direct), np.asarray(b.tangent_relres),
+                time.perf_counter() - t0)
 
     def stress_voigt(self):
         return self.batch.stress_voigt()
@@ -311,19 +316,24 @@ CellShardActor = ray.remote(CellShard)
 # --------------------------------------------------------------------------- the pool
 @dataclass
 class Traffic:
-    """What the fan-outs of a batch cost: per method, calls, array bytes sent and received
-    (numpy ``nbytes`` of the arguments and results, all workers), and the wall time from
-    sending to the last result, s."""
+    """What the fan-outs of a batch cost, per method: calls, array bytes sent and received
+    (numpy ``nbytes`` of the arguments and results, all workers), the wall time from
+    sending to the last result (s), and of it the time the slowest worker spent computing
+    (s; the solve and the tangent report theirs), so ``seconds - busy`` is the overhead."""
 
     calls: dict = field(default_factory=dict)
     sent: dict = field(default_factory=dict)
     received: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
+    busy: dict = field(default_factory=dict)
 
     def add(self, method: str, sent: int, received: int, seconds: float) -> None:
         for d, v in ((self.calls, 1), (self.sent, sent), (self.received, received),
                      (self.seconds, seconds)):
             d[method] = d.get(method, 0) + v
+
+    def add_busy(self, method: str, seconds: float) -> None:
+        self.busy[method] = self.busy.get(method, 0.0) + seconds
 
 
 def _nbytes(obj) -> int:
@@ -369,6 +379,7 @@ class Workers:
         self.actors: list = []
         self.places: list[dict] = []
         self.generation = 0  # the batch the actors hold (ShardedBatch.generation)
+        self.last_batch: ShardedBatch | None = None
         self._owns_ray = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -441,8 +452,9 @@ class Workers:
     # ------------------------------------------------------------------ batches
     def batch(self, packings, params, settings, bonds=None) -> "ShardedBatch":
         """A :class:`ShardedBatch` of the packings (the arguments of :class:`CellBatch`);
-        the pool's previous batch is released."""
-        return ShardedBatch(self, packings, params, settings, bonds)
+        the pool's previous batch is released (:attr:`last_batch`: this one)."""
+        self.last_batch = ShardedBatch(self, packings, params, settings, bonds)
+        return self.last_batch
 
     def material(self, batch: "ShardedBatch", **kw) -> "ShardedMaterial":
         """The :class:`ShardedMaterial` over ``batch`` (keywords of :class:`CellMaterial`)."""
@@ -551,6 +563,7 @@ class ShardedBatch:
         self.npf = np.float64 if workers.precision == "float64" else np.float32
         self._settings = settings
         self.traffic = Traffic()
+        self.stopped_apart = 0  # failed trials the workers may have stopped apart (_stopped_apart)
         self.err_np = np.zeros(self.C, dtype=np.int64)
         self.tangent_direct = np.zeros(self.C, dtype=bool)
         self.tangent_relres = np.zeros(self.C)
@@ -599,15 +612,21 @@ class ShardedBatch:
         whole batch, in cell order."""
         dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (self.C, 2, 2))
         parts = self._fan("solve", [(np.ascontiguousarray(d), give_up) for d in self._split(dE)])
-        self._stress = np.concatenate([s for _, s in parts])
-        rep = _merged_report([r for r, _ in parts])
+        self.traffic.add_busy("solve", max(p[2] for p in parts))
+        self._stress = np.concatenate([p[1] for p in parts])
+        reports = [p[0] for p in parts]
+        rep = _merged_report(reports)
         self.err_np = rep.error.copy()
+        if give_up is not None and not rep.all_converged and _stopped_apart(reports,
+                                                                              self._settings):
+            self.stopped_apart += 1
         return rep
 
     def tangent(self) -> np.ndarray:
         """(C, 3, 3) consistent tangent of the converged trial (sets ``err_np``,
         ``tangent_direct``, ``tangent_relres`` as one batch's tangent does)."""
         parts = self._fan("tangent")
+        self.traffic.add_busy("tangent", max(p[4] for p in parts))
         self.err_np = np.concatenate([p[1] for p in parts])
         self.tangent_direct = np.concatenate([p[2] for p in parts])
         self.tangent_relres = np.concatenate([p[3] for p in parts])
@@ -663,6 +682,18 @@ class ShardedBatch:
         out = self.workers.fan_out("snapshot", {k: (c - self.blocks[k][0],)}, self.blocks,
                                    self.traffic)
         return out[k]
+
+
+def _stopped_apart(reports: list[dict], settings) -> bool:
+    """Whether a failed trial may have left the bits of one batch: with the cells'
+    sub-steps on, cells of two or more workers sub-stepped or failed, so a worker may have
+    gone on past the round at which one batch stops them all (``give_up``; the module
+    docstring). An over-estimate: True does not mean the bits differ."""
+    if settings.max_substeps <= 1:
+        return False
+    busy = [bool((r["substeps"] is not None and np.any(np.asarray(r["substeps"]) > 1))
+                 or not np.all(r["converged"])) for r in reports]
+    return sum(busy) >= 2
 
 
 def _merged_report(parts: list[dict]) -> StepReport:
