@@ -58,6 +58,7 @@ LEVERS = {
     "warm_tangent": (("taichi_gem.cell.tangent", "taichi_gem.solver"),
                      ("warm_start", "_warm_start"), _cold_tangent),
     "cycle": (("taichi_gem.cell.solver", "taichi_gem.solver"), ("CYCLE_ESCAPES",), 10**9),
+    "lazy_tangent": (("taichi_gem.macro.newton",), ("LAZY_TANGENTS",), False),
 }
 
 
@@ -114,7 +115,8 @@ def main(argv=None):
     scene = parse_scene(data, str(scene_file), scene_file.parent)
 
     trials = []  # per trial: (iterations (C,), krylov (C,)) of the equilibrium solve
-    orig = fe2.CellMaterial._trial
+    solve = "trial_stress" if hasattr(fe2.CellMaterial, "trial_stress") else "_trial"
+    orig = getattr(fe2.CellMaterial, solve)
 
     def recording(self, E_step):
         try:
@@ -125,12 +127,12 @@ def main(argv=None):
                 trials.append((np.asarray(rep.iterations).copy(),
                                np.asarray(rep.krylov_iterations).copy()))
 
-    fe2.CellMaterial._trial = recording
+    setattr(fe2.CellMaterial, solve, recording)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_biaxial_"))
     t0 = time.perf_counter()
     summary = run_scene(scene, out, stop_after=args.steps, progress=False)
     wall = time.perf_counter() - t0
-    fe2.CellMaterial._trial = orig
+    setattr(fe2.CellMaterial, solve, orig)
 
     conv = list(csv.DictReader((out / "convergence.csv").open()))
     run = json.loads((out / "run.json").read_text())

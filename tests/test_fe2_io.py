@@ -266,7 +266,10 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
     assert np.all(col["median_cell_matvecs"] <= col["p95_cell_matvecs"])
     assert np.all(col["p95_cell_matvecs"] <= col["max_cell_matvecs"])
     assert np.all(col["max_cell_matvecs"][col["max_cell_iterations"] > 0] > 0), trials
-    assert np.all((col["tangent_s"] > 0) & (col["tangent_s"] < col["wall_s"])), trials
+    assert np.all((col["tangent_s"] >= 0) & (col["tangent_s"] < col["wall_s"])), trials
+    # lazy tangents: a trial without its tangent is the last of its step (it converged)
+    lazy = col["tangent_s"] == 0
+    assert 0 < np.count_nonzero(~lazy) and np.all(np.diff(col["load_step"][lazy]) > 0), trials
     # the sub-step log: one row per committed sub-step, the last of each load step that
     # step's row of load_displacement.csv; none controlled (no path following here)
     shead, subs = read_csv(full / "substeps.csv")

@@ -263,6 +263,8 @@ class CellMaterial:
         self.trial_log = None  # callable(record) after every trial (see trial)
         self._last_tangent_s = 0.0  # the last trial's tangent time (trial log)
         self._trial_tangent: np.ndarray | None = None
+        self._last_tangent: np.ndarray | None = None  # the last tangent computed
+        self._pending = None  # (E_step, t0) of the trial whose record is not logged yet
         self.committed_tangent: np.ndarray | None = None
         if prepare:
             rep = self.solve_cells(np.zeros((2, 2)))
@@ -280,16 +282,109 @@ class CellMaterial:
     # ----------------------------------------------------------------- protocol
     def trial(self, E_step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Re-solve every cell from its committed state under the step strain ``E_step``
-        (:meth:`_trial`), and hand a :data:`TRIAL_COLUMNS` record of it to
-        :attr:`trial_log` if set (``taichi-gem run`` writes them to ``trials.csv``)."""
+        and compute their tangent: :meth:`trial_stress` then :meth:`trial_tangent`."""
+        stress = self.trial_stress(E_step)
+        return stress, self.trial_tangent()
+
+    def trial_stress(self, E_step: np.ndarray) -> np.ndarray:
+        """Re-solve every cell from its committed state under the step strain ``E_step``,
+        without the tangent (the lazy half of the protocol, :mod:`taichi_gem.macro.newton`).
+
+        Parameters
+        ----------
+        E_step : (n_gp, 3) array
+            Strain increment of the load step (Voigt, engineering shear), from the
+            committed state: the total increment, never a Newton correction.
+
+        Returns
+        -------
+        stress : (n_gp, 3) array
+            Homogenised stress (34), MPa, tension-positive.
+
+        Raises
+        ------
+        MaterialFailure
+            When any cell does not reach equilibrium (or gives a non-finite stress); the
+            message names the Gauss points, residuals and error bits.
+
+        A :data:`TRIAL_COLUMNS` record of the trial goes to :attr:`trial_log` (if set) once
+        the trial is over: at its tangent, or at the next trial, commit or revert.
+        """
+        self._flush_log()
+        E_step = np.asarray(E_step, dtype=np.float64)
+        if E_step.shape != (self.n_gp, 3):
+            raise ValueError(f"E_step must have shape {(self.n_gp, 3)}, got {E_step.shape}")
+        b = self.batch
+        self.stats.trials += 1
         t0 = time.perf_counter()
-        try:
-            out = self._trial(E_step)
-        except MaterialFailure:
-            self._log_trial(E_step, t0, ok=False)
-            raise
-        self._log_trial(E_step, t0, ok=True)
-        return out
+        self._last_tangent_s = 0.0
+        self._trial_stress = self._trial_tangent = None
+        rep = self.solve_cells(voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
+        self.stats.solve_s += time.perf_counter() - t0
+        self.last_report = rep
+        self._pending = (E_step, t0)
+        self.stats.max_iterations = int(np.max(rep.iterations, initial=0))
+        if rep.substeps is not None:
+            self.stats.substepped_cells += int(np.count_nonzero(rep.substeps > 1))
+        if not rep.all_converged:
+            self._fail(self._failure_message(rep, E_step))
+        self.stats.loose_cells += int(np.count_nonzero(rep.error & ERR_LOOSE))
+        stress = b.stress_voigt()
+        if not np.all(np.isfinite(stress)):
+            gp = int(np.flatnonzero(~np.isfinite(stress).all(1))[0])
+            self._fail(f"non-finite stress at {gauss_label(gp)}")
+        self._trial_stress = stress
+        return stress
+
+    def trial_tangent(self) -> np.ndarray:
+        """(n_gp, 3, 3) consistent tangent dSigma/dE of the last :meth:`trial_stress`, MPa,
+        by static condensation; a cell whose condensation solves fail gets its committed
+        tangent (``TANGENT_FALLBACK_RELRES``).
+
+        Raises
+        ------
+        MaterialFailure
+            When a tangent is non-finite and there is no committed one to fall back on.
+        """
+        if self._trial_stress is None:
+            raise RuntimeError("trial_tangent needs a trial_stress that succeeded")
+        b = self.batch
+        t1 = time.perf_counter()
+        tangent = self.cells_tangent()
+        self._last_tangent_s = time.perf_counter() - t1
+        self.stats.tangent_s += self._last_tangent_s
+        if np.any(b.err_np & ERR_KRYLOV):
+            self.stats.tangent_warnings += 1
+        self.stats.tangent_direct += int(np.count_nonzero(b.tangent_direct))
+        failed = (~(b.tangent_relres <= TANGENT_FALLBACK_RELRES)
+                  | ~np.isfinite(tangent).all((1, 2)))
+        if failed.any() and self.committed_tangent is not None:
+            # a condensation solve that did not converge (float32, a near-mechanism) can
+            # return anything, up to 1e16 (measured): a quasi-Newton iteration with the
+            # cell's committed tangent instead; the stress, hence the residual, is exact
+            tangent = np.where(failed[:, None, None], self.committed_tangent, tangent)
+            self.stats.tangent_fallbacks += int(np.count_nonzero(failed))
+        if not np.all(np.isfinite(tangent)):
+            gp = int(np.flatnonzero(~np.isfinite(tangent).all((1, 2)))[0])
+            self._fail(f"non-finite stress or tangent at {gauss_label(gp)}")
+        self._trial_tangent = self._last_tangent = tangent
+        self._flush_log()
+        return tangent
+
+    def _fail(self, message: str) -> None:
+        """Count a failed trial, log it and raise :class:`MaterialFailure`."""
+        self.stats.failures += 1
+        self.stats.last_failure = message
+        self._flush_log(ok=False)
+        raise MaterialFailure(message)
+
+    def _flush_log(self, ok: bool = True) -> None:
+        """Hand the pending trial's record to :attr:`trial_log` (if any)."""
+        if self._pending is None:
+            return
+        E_step, t0 = self._pending
+        self._pending = None
+        self._log_trial(E_step, t0, ok)
 
     def _log_trial(self, E_step, t0, ok: bool) -> None:
         if self.trial_log is None or self.last_report is None:
@@ -316,71 +411,6 @@ class CellMaterial:
             "max_cell_matvecs": int(np.max(mv, initial=0)),
             "tangent_s": self._last_tangent_s})
 
-    def _trial(self, E_step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Re-solve every cell from its committed state under the step strain ``E_step``.
-
-        Parameters
-        ----------
-        E_step : (n_gp, 3) array
-            Strain increment of the load step (Voigt, engineering shear), from the
-            committed state: the total increment, never a Newton correction.
-
-        Returns
-        -------
-        stress : (n_gp, 3) array
-            Homogenised stress (34), MPa, tension-positive.
-        tangent : (n_gp, 3, 3) array
-            Consistent tangent dSigma/dE by static condensation, MPa.
-
-        Raises
-        ------
-        MaterialFailure
-            When any cell does not reach equilibrium (or gives a non-finite stress or
-            tangent); the message names the Gauss points, residuals and error bits.
-        """
-        E_step = np.asarray(E_step, dtype=np.float64)
-        if E_step.shape != (self.n_gp, 3):
-            raise ValueError(f"E_step must have shape {(self.n_gp, 3)}, got {E_step.shape}")
-        b = self.batch
-        self.stats.trials += 1
-        t0 = time.perf_counter()
-        self._last_tangent_s = 0.0
-        rep = self.solve_cells(voigt_to_tensor(E_step), give_up=0)  # one failure fails the trial
-        t1 = time.perf_counter()
-        self.stats.solve_s += t1 - t0
-        self.last_report = rep
-        self.stats.max_iterations = int(np.max(rep.iterations, initial=0))
-        if rep.substeps is not None:
-            self.stats.substepped_cells += int(np.count_nonzero(rep.substeps > 1))
-        if not rep.all_converged:
-            self.stats.failures += 1
-            self.stats.last_failure = self._failure_message(rep, E_step)
-            raise MaterialFailure(self.stats.last_failure)
-        stress = b.stress_voigt()
-        tangent = self.cells_tangent()
-        self._last_tangent_s = time.perf_counter() - t1
-        self.stats.tangent_s += self._last_tangent_s
-        if np.any(b.err_np & ERR_KRYLOV):
-            self.stats.tangent_warnings += 1
-        self.stats.tangent_direct += int(np.count_nonzero(b.tangent_direct))
-        failed = (~(b.tangent_relres <= TANGENT_FALLBACK_RELRES)
-                  | ~np.isfinite(tangent).all((1, 2)))
-        if failed.any() and self.committed_tangent is not None:
-            # a condensation solve that did not converge (float32, a near-mechanism) can
-            # return anything, up to 1e16 (measured): a quasi-Newton iteration with the
-            # cell's committed tangent instead; the stress, hence the residual, is exact
-            tangent = np.where(failed[:, None, None], self.committed_tangent, tangent)
-            self.stats.tangent_fallbacks += int(np.count_nonzero(failed))
-        self.stats.loose_cells += int(np.count_nonzero(rep.error & ERR_LOOSE))
-        if not (np.all(np.isfinite(stress)) and np.all(np.isfinite(tangent))):
-            bad = ~np.isfinite(stress).all(1) | ~np.isfinite(tangent).all((1, 2))
-            gp = int(np.flatnonzero(bad)[0])
-            self.stats.failures += 1
-            self.stats.last_failure = f"non-finite stress or tangent at {gauss_label(gp)}"
-            raise MaterialFailure(self.stats.last_failure)
-        self._trial_stress, self._trial_tangent = stress, tangent
-        return stress, tangent
-
     def solve_cells(self, dE, give_up=None):
         """The cells' equilibrium under the step strain ``dE`` (:func:`solve_batch`); the
         one place a trial solves them (:class:`~taichi_gem.coupling.shards.ShardedMaterial`
@@ -397,18 +427,25 @@ class CellMaterial:
         return cell_snapshot(self.batch, gp)
 
     def commit(self) -> None:
-        """Commit every cell's last trial (records broken bonds)."""
+        """Commit every cell's last trial (records broken bonds). A trial committed
+        without its tangent (:meth:`trial_stress` alone) keeps the last tangent computed
+        as the committed one (the fallback of a failed cell tangent)."""
+        self._flush_log()
         self.batch.commit()
         if self._trial_stress is not None:
             self.committed_stress = self._trial_stress
-            self.committed_tangent = self._trial_tangent
+            self.committed_tangent = (self._trial_tangent if self._trial_tangent is not None
+                                      else self._last_tangent)
             self._count_flowed(self.last_report)
         self._trial_stress = self._trial_tangent = None
+        self._last_tangent = self.committed_tangent
 
     def revert(self) -> None:
-        """Discard every cell's trial."""
+        """Discard every cell's trial (and the tangents computed since the last commit)."""
+        self._flush_log()
         self.batch.revert()
         self._trial_stress = self._trial_tangent = None
+        self._last_tangent = self.committed_tangent
 
     def _count_flowed(self, rep) -> None:
         """Add the cells of the committed trial ``rep`` accepted above the cells' own
@@ -503,6 +540,7 @@ class CellMaterial:
             self.stats.max_flow_residual = float(flow[1])
         self.batch.load_state(d)
         self._trial_stress = self._trial_tangent = None
+        self._last_tangent = self.committed_tangent
 
     # ----------------------------------------------------------------- helpers
     def _failure_message(self, rep, E_step, show: int = 4) -> str:

@@ -77,6 +77,9 @@ TRUST_PINNED = 1e-3
 # at its bisection floor on a fixed radius of 2x). A failed trial (halved away by
 # ``backtracks``) fixes the radius at the halved iterate for the rest of the step.
 TRUST_GROWTH = 2.0
+# Materials with the lazy protocol get their tangent only where the iteration goes on from
+# an iterate (module docstring; off only to measure it, docs/decisions/lazy-tangent.md).
+LAZY_TANGENTS = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -307,7 +310,7 @@ def newton_step(mesh, material: MaterialPoint, state: State, constraint: Constra
                           load_factor=c.load_factor(mu), attempt=u.copy(),
                           controlled=c.controlled)
 
-    lazy = callable(getattr(material, "trial_stress", None)) and callable(
+    lazy = LAZY_TANGENTS and callable(getattr(material, "trial_stress", None)) and callable(
         getattr(material, "trial_tangent", None))
     u = state.u.copy()
     K_last = assemble_stiffness(quad, state.tangent, s.thickness)  # of the last tangent
