@@ -94,7 +94,7 @@ def main(argv=None):
 
     fe2 = _module("taichi_gem.coupling.fe2", "taichi_gem.fe2")
     taichi_gem.init(arch="cpu", precision="float64")
-    run_scene = _module("taichi_gem.cli.run", "taichi_gem.cmd_run").run_scene
+    run_scene = _module("taichi_gem.coupling.run", "taichi_gem.cli.run", "taichi_gem.cmd_run").run_scene
     parse_scene = _module("taichi_gem.io.scene", "taichi_gem.scene").parse_scene
 
     here = Path(taichi_gem.__file__).resolve().parent

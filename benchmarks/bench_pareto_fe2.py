@@ -39,7 +39,7 @@ def _packing() -> str:
 def _child(spec):
     import taichi_gem
     from taichi_gem.cli.example import biaxial_scene
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
     from taichi_gem.pictures.figures import _read_csv, specimen_curves
     from taichi_gem.io.scene import parse_scene
 

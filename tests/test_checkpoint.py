@@ -84,7 +84,7 @@ def test_resume_needs_the_checkpoint_precision_and_backend(tmp_path, was, now, o
 
 
 def test_a_run_records_its_backend_and_refuses_to_resume_in_float32(ti_runtime, tmp_path):
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
     from taichi_gem.io.scene import load_scene
     from taichi_gem.runtime.backend import Runtime
 

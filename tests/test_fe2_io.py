@@ -292,11 +292,11 @@ def test_a_run_killed_inside_a_load_step_resumes_from_its_last_substep(ti_runtim
     after the first half of load step 3 resumes there (not at step 2) to the same result
     as the run that was not killed: same CSV rows, same sub-step and iteration counts."""
     import taichi_gem.macro.solver as ms
-    import taichi_gem.io.checkpoint as cp
+    import taichi_gem.coupling.run as cr  # where the run calls save_checkpoint
     from taichi_gem.io.checkpoint import load_checkpoint
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
-    real_step, real_save = ms.solve_step, cp.save_checkpoint
+    real_step, real_save = ms.solve_step, cr.save_checkpoint
     calls = []
 
     def bisect_every_step(mesh, material, state, loads, **kw):
@@ -319,13 +319,13 @@ def test_a_run_killed_inside_a_load_step_resumes_from_its_last_substep(ti_runtim
         if kw["meta"].get("partial") and kw["step"] == 2:
             raise Killed
 
-    monkeypatch.setattr(cp, "save_checkpoint", kill_inside_step_3)
+    monkeypatch.setattr(cr, "save_checkpoint", kill_inside_step_3)
     part = tmp_path / "part"
     with pytest.raises(Killed):
         run_scene(scene, part)
     ck = load_checkpoint(part / "checkpoint.npz")
     assert ck.step == 2 and ck.meta["partial"]["load_factor"] == pytest.approx(0.75), ck.meta
-    monkeypatch.setattr(cp, "save_checkpoint", real_save)
+    monkeypatch.setattr(cr, "save_checkpoint", real_save)
     n_before = len(calls)
     assert run_scene(scene, part, resume=True).status == "finished"
     assert len(calls) - n_before == 1 + 3, "resumed at the second half of step 3"
@@ -345,7 +345,7 @@ def test_carry_substep_starts_a_load_step_at_twice_the_last_substep(ti_runtime, 
     same converged sub-steps, so the same CSV rows (to the cells' tolerance). A run stopped after step 2 resumes with
     the carried size from its checkpoint (the same trials as the run that was not)."""
     import taichi_gem.macro.solver as ms
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
     real_step = ms.solve_step
     calls = []
@@ -400,24 +400,24 @@ def test_the_run_line_states_what_the_result_owes_to_the_rescue_tolerance(tmp_pa
 
 
 def test_a_resumed_trial_log_from_before_new_columns_gets_them_as_nan(tmp_path):
-    from taichi_gem.cli.run import _trial_log
+    from taichi_gem.io.history import trial_log
     from taichi_gem.coupling.fe2 import TRIAL_COLUMNS
 
     old_head = ",".join(("load_step",) + TRIAL_COLUMNS[:-2])
     path = tmp_path / "trials.csv"
     path.write_text(old_head + "\n" + "3," + ",".join(["1"] * (len(TRIAL_COLUMNS) - 2)) + "\n")
-    _, write = _trial_log(path, append=True)
+    _, write = trial_log(path, TRIAL_COLUMNS, append=True)
     write(4, {c: 2 for c in TRIAL_COLUMNS})
     head, rows = read_csv(path)
     assert head == ["load_step", *TRIAL_COLUMNS], head
     assert rows.shape == (2, len(TRIAL_COLUMNS) + 1), rows
     assert np.all(np.isnan(rows[0, -2:])) and np.all(rows[1, 1:] == 2), rows
-    _trial_log(path, append=False)  # a fresh run starts the log anew
+    trial_log(path, TRIAL_COLUMNS, append=False)  # a fresh run starts the log anew
     assert path.read_text() == ",".join(("load_step",) + TRIAL_COLUMNS) + "\n"
 
 
 def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
-    from taichi_gem.cli.run import build_problem
+    from taichi_gem.coupling.problem import build_problem
 
     text = TINY.replace("[solver]", "[solver]\nrescue_restarts = 3\nrescue_tol_stall = 0.05")
     text = text.replace(
@@ -449,7 +449,7 @@ def test_solver_keys_reach_the_newton_and_the_path(ti_runtime, tmp_path, monkeyp
                                                    func, kw, line, value):
     import importlib
 
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
     mod = importlib.import_module(module)
     seen = []

@@ -46,7 +46,7 @@ def test_a_load_on_a_boundary_line_of_the_same_mesh_is_applied(tmp_path):
 
 
 def test_a_scene_load_on_an_interior_physical_line_names_the_group(tmp_path):
-    from taichi_gem.cli.run import build_problem
+    from taichi_gem.coupling.problem import build_problem
     from taichi_gem.io.scene import load_scene
 
     _write_two_quads(tmp_path / "m.msh")

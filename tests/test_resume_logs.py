@@ -19,26 +19,26 @@ class Killed(Exception):
 
 def test_a_run_killed_between_checkpoints_resumes_to_the_same_logs(ti_runtime, tmp_path,
                                                                    monkeypatch):
-    import taichi_gem.io.checkpoint as cp
-    from taichi_gem.cli.run import run_scene
+    import taichi_gem.coupling.run as cr  # where the run calls save_checkpoint
+    from taichi_gem.coupling.run import run_scene
     from taichi_gem.io.checkpoint import load_checkpoint
     from taichi_gem.io.scene import load_scene
 
     scene = load_scene(scene_file(tmp_path, TINY.replace(
         'title = "tiny"', 'title = "tiny"\nfigures = false\ncheckpoint_every = 2')))
     assert run_scene(scene, tmp_path / "full").status == "finished"
-    real_save = cp.save_checkpoint
+    real_save = cr.save_checkpoint
 
     def kill_before_step_4(path, **kw):
         if kw["step"] == 4:
             raise Killed
         real_save(path, **kw)
 
-    monkeypatch.setattr(cp, "save_checkpoint", kill_before_step_4)
+    monkeypatch.setattr(cr, "save_checkpoint", kill_before_step_4)
     part = tmp_path / "part"
     with pytest.raises(Killed):
         run_scene(scene, part)
-    monkeypatch.setattr(cp, "save_checkpoint", real_save)
+    monkeypatch.setattr(cr, "save_checkpoint", real_save)
     assert load_checkpoint(part / "checkpoint.npz").step == 2
     _, subs_killed = read_csv(part / "substeps.csv")
     assert set(subs_killed[:, 0].astype(int)) == {1, 2, 3, 4}, "the kill came too early"

@@ -80,7 +80,7 @@ def reduced_biaxial(packing, steps=4, cells=None, solver=None):
 @pytest.fixture(scope="module")
 def bonded_alone(ti_runtime, tmp_path_factory):
     """The bonded block run in this process (the reference)."""
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
     out = tmp_path_factory.mktemp("bonded_alone")
     assert run_scene(bonded_block(), out).status == "finished"
@@ -164,7 +164,7 @@ def test_blocks_are_contiguous_and_a_worker_needs_a_gauss_point():
 
 # ------------------------------------------------------------------ the same bits
 def test_two_workers_give_the_bonded_block_of_one_process(pair, bonded_alone, tmp_path):
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
     assert run_scene(bonded_block(), tmp_path / "two", workers=pair).status == "finished"
     assert_same_run(bonded_alone, tmp_path / "two")
@@ -173,7 +173,7 @@ def test_two_workers_give_the_bonded_block_of_one_process(pair, bonded_alone, tm
 
 
 def test_two_workers_give_the_reduced_biaxial_of_one_process(pair, rve64, tmp_path):
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
     scene = reduced_biaxial(rve64)
     assert run_scene(scene, tmp_path / "one").status == "finished"
@@ -190,7 +190,7 @@ def test_failed_trials_give_the_rows_and_the_failure_of_one_process(pair, rve64,
     fails at its bisection floor: the same trial rows (failed cells, abandoned ones, the
     first failed Gauss point) and the same one-line failure as one process, and run.json
     counts the failed trials in which the workers may have stopped apart."""
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
     scene = reduced_biaxial(rve64, steps=2, cells={"max_newton": 3},
                             solver={"max_bisections": 1, "path_following": 0,
@@ -210,7 +210,7 @@ def test_failed_trials_give_the_rows_and_the_failure_of_one_process(pair, rve64,
 # ------------------------------------------------------------------ checkpoints, faults
 def test_a_checkpoint_resumes_with_another_number_of_workers(pair, bonded_alone, tmp_path):
     """2 workers for 3 load steps, then one process; one process, then 3 workers."""
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
 
     scene = bonded_block()
     a = tmp_path / "two_then_one"
@@ -230,10 +230,10 @@ def test_a_killed_worker_ends_the_run_in_one_line_and_resume_gives_the_same_resu
     trial ends the run with one line naming the worker, its Gauss points and that
     checkpoint; --resume (the pool restarts the worker) ends where the run that was not
     killed ends, to the bit."""
-    import taichi_gem.io.checkpoint as cp
-    from taichi_gem.cli.run import run_scene
+    import taichi_gem.coupling.run as cr  # where the run calls save_checkpoint
+    from taichi_gem.coupling.run import run_scene
 
-    real_save, victim = cp.save_checkpoint, []
+    real_save, victim = cr.save_checkpoint, []
 
     def kill_after_step_2(path, **kw):
         real_save(path, **kw)
@@ -241,7 +241,7 @@ def test_a_killed_worker_ends_the_run_in_one_line_and_resume_gives_the_same_resu
             victim.append(pair.pids()[1])
             os.kill(victim[0], signal.SIGKILL)
 
-    monkeypatch.setattr(cp, "save_checkpoint", kill_after_step_2)
+    monkeypatch.setattr(cr, "save_checkpoint", kill_after_step_2)
     part = tmp_path / "part"
     with pytest.raises(WorkerLost) as err:
         run_scene(bonded_block(), part, workers=pair)
@@ -251,7 +251,7 @@ def test_a_killed_worker_ends_the_run_in_one_line_and_resume_gives_the_same_resu
     assert f"the last checkpoint is {part / 'checkpoint.npz'} (after load step 2)" in msg, msg
     info = json.loads((part / "run.json").read_text())
     assert info["status"] == "failed" and info["last_step"] == 2, info
-    monkeypatch.setattr(cp, "save_checkpoint", real_save)
+    monkeypatch.setattr(cr, "save_checkpoint", real_save)
     assert run_scene(bonded_block(), part, resume=True, workers=pair).status == "finished"
     assert victim[0] not in pair.pids(), "the killed worker was not replaced"
     assert_same_run(bonded_alone, part, resumed=True)

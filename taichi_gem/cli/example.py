@@ -149,7 +149,7 @@ def run_biaxial(out, pressures, full=False, progress=None, log=print, n_disks=No
     """
     if n_disks is None:
         n_disks = 200 if full else REDUCED["disks"]
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
     from taichi_gem.pictures.figures import plot_specimen_curves, specimen_curves
     from taichi_gem.io.scene import parse_scene
 
@@ -194,7 +194,7 @@ def bending_scene(full: bool, size=None) -> dict:
 def run_bending(out, full=False, progress=None, log=print, size=None) -> Path:
     """Run the bending example (loading, then unloading to zero load) into ``out``;
     resumes an interrupted run, skips a finished one. Returns the run folder."""
-    from taichi_gem.cli.run import run_scene
+    from taichi_gem.coupling.run import run_scene
     from taichi_gem.io.scene import parse_scene
 
     out = Path(out)
