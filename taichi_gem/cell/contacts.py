@@ -67,7 +67,7 @@ def rebuild_neighbours(batch, mask) -> None:
     b.set_active(mask)
     kn_.effective_fractional(b.d_cell, b.s, b.du, b.H0, b.dE, b.active, b.s_eff, b.serial)
     Hp = trial_cell_matrices(b)
-    area = np.abs(np.linalg.det(Hp))
+    area = np.linalg.det(Hp)  # signed: a flipped cell (det <= 0) has no width at all
     w1 = area / np.linalg.norm(Hp[:, :, 1], axis=1)  # distance between faces s1 = const
     w2 = area / np.linalg.norm(Hp[:, :, 0], axis=1)
     skin = b.settings.skin * b.rmean_np
@@ -75,6 +75,9 @@ def rebuild_neighbours(batch, mask) -> None:
     small = mask & ((w1 < cutoff) | (w2 < cutoff))
     if small.any():
         c = int(np.argmax(small))
+        if area[c] <= 0:
+            raise CellTooSmall(f"cell {c} is flipped by its strain: det((I + dE) H0) = "
+                               f"{area[c]:.4g} mm^2 <= 0")
         raise CellTooSmall(
             f"cell {c} is too small for its disks: width {min(w1[c], w2[c]):.4g} mm "
             f"< 2 r_max + skin = {cutoff[c]:.4g} mm"
@@ -183,6 +186,7 @@ def lists_stale(batch, mask) -> np.ndarray:
     drift = b.host(b.drift).astype(np.float64)
     F = np.einsum("cab,cbd->cad", trial_cell_matrices(b), np.linalg.inv(b.H_build_np))
     smin = np.linalg.svd(F, compute_uv=False)[:, -1]
+    smin[np.linalg.det(F) <= 0] = 0.0  # a flip (even an isometric one) rebuilds, and is refused
     skin = b.settings.skin * b.rmean_np
     bound = 2.0 * drift + (1.0 - smin) * (2.0 * b.rmax_np + skin)
     return np.asarray(mask, dtype=bool) & (bound >= 0.999 * skin)

@@ -67,8 +67,10 @@ class SolverSettings:
     tol_eq : float
         Equilibrium (40) holds when every disk's out-of-balance generalized force
         |(F1, F2, M/r)| <= tol_eq * (mean |f| over active contacts of its cell)
-        + 100 eps kn L (the rounding noise of forces in a cell of size L, so that a
-        stress-free cell converges too).
+        + the precision's rounding allowance (``cell.solver.rounding_allowance``:
+        100 eps kn L, so that a stress-free cell converges too, or 10 eps kn 2 r_max for a
+        loaded float32 cell). In float32 that allowance, not tol_eq, sets the bound below
+        about 1e-4 (docs/cell_solver.md, "The float32 equilibrium floor").
     tol_stall : float
         A cell whose iteration stalls (even after the relaxation fallback) or runs out of
         iterations is still accepted when its largest disk residual is below tol_stall

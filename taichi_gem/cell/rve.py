@@ -4,6 +4,11 @@
 packing's (equilibrated) state and returns one row per step, the first row the initial
 state. A step that does not converge is reverted and split in halves, down to
 ``max_bisections`` levels; below that the run stops with :class:`RveError`.
+
+A path that flips or collapses the cell is refused before any solve (:func:`check_path`).
+Every row's ``residual`` (largest disk residual over the mean contact force) is at most its
+``tolerance``: the bound the solve held it to (``cell.solver.tolerance_of``: tol_eq plus the
+precision's rounding allowance, or tol_stall for a cell accepted loose).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from taichi_gem.cell import solver as cell_solver
 from taichi_gem.cell.tangent import consistent_tangent
 
 COLUMNS = ("xi", "E11", "E22", "E12", "S11", "S22", "S12", "iterations", "residual",
-           "contacts", "sliding", "broken")
+           "contacts", "sliding", "broken", "tolerance")
 
 
 class RveError(RuntimeError):
@@ -38,11 +43,105 @@ class RveResult:
         return {k: self.rows[:, i] for i, k in enumerate(COLUMNS)}
 
 
-def _row(batch, xi, E, iterations, residual):
+def _row(batch, xi, E, iterations, residual, tolerance):
     S = batch.stress_voigt()[0]
     cnt = batch.contact_counts()[0]
     return [xi, E[0, 0], E[1, 1], E[0, 1], S[0], S[1], S[2], iterations, residual,
-            cnt[0], cnt[1], cnt[2]]
+            cnt[0], cnt[1], cnt[2], tolerance]
+
+
+def strain_path(packing: Packing, direction, xi_end: float, steps: int,
+                settings: SolverSettings) -> np.ndarray:
+    """The (2, 2) strain direction D of a path E = xi D, its arguments checked and the path
+    refused where it flips or collapses the cell (:func:`check_path`); numpy only, so a
+    caller can refuse a path before Taichi starts."""
+    if isinstance(steps, bool) or int(steps) != steps or steps < 1:
+        raise ValueError(f"--steps must be an integer >= 1, got {steps}")
+    if not np.isfinite(xi_end):
+        raise ValueError(f"--to must be finite, got {xi_end}")
+    d = np.asarray(direction, dtype=np.float64)
+    if d.shape != (3,) or not np.all(np.isfinite(d)):
+        raise ValueError(f"--strain needs three finite numbers E11,E22,E12, got {direction}")
+    D = np.array([[d[0], d[2]], [d[2], d[1]]])
+    check_path(packing, D, xi_end, int(steps), settings.skin)
+    return D
+
+
+def check_path(packing: Packing, D, xi_end: float, steps: int, skin: float) -> None:
+    """Refuse, before any solve, a strain path E = xi D (xi from 0 to ``xi_end`` in
+    ``steps`` equal steps) on which the cell flips or collapses.
+
+    Committed steps compose, so the cell after step k is (I + dxi D)^k H (dxi = xi_end /
+    steps) while the curve reports E = k dxi D. Refused, naming the first step that fails:
+
+    - a flip: det(I + xi D) <= 0 anywhere on the path (the strain inverts the cell; a
+      point on the path, not only the steps' ends, since det(I + xi D) is quadratic in xi
+      and can dip below 0 between two steps);
+    - a collapse: the cell's area after a step below its disks' own area pi sum r^2 (a
+      solid fraction above 1: rigid disks cannot fill more than the cell);
+    - a cell narrower than 2 r_max + skin r_mean after a step (``skin`` the neighbour-list
+      skin, a fraction of the mean radius: the limit of ``cell.contacts.rebuild_neighbours``).
+
+    Parameters
+    ----------
+    D : (2, 2) array
+        Symmetric strain direction, tensor components.
+
+    Raises
+    ------
+    ValueError
+        One line: the step, its xi, the value and the limit.
+    """
+    D = np.asarray(D, dtype=np.float64)
+    k_flip, xi_flip = _first_flip(D, xi_end, steps)
+    last = steps if k_flip is None else k_flip - 1
+    if last >= 1:
+        _check_cells(packing, D, xi_end / steps, last, steps, skin)
+    if k_flip is not None:
+        raise ValueError(
+            f"step {k_flip} of {steps} (xi = {xi_end * k_flip / steps:g}) passes det(I + E) = 0 "
+            f"at xi = {xi_flip:.4g}: the strain flips the cell (det(I + E) must stay > 0 "
+            f"along the path)")
+
+
+def _first_flip(D, xi_end, steps):
+    """(k, xi) of the first xi in (0, xi_end] with det(I + xi D) <= 0 and its step k, or
+    (None, None). det(I + xi D) = 1 + xi tr D + xi^2 det D."""
+    if xi_end == 0:
+        return None, None
+    roots = np.roots([np.linalg.det(D), np.trace(D), 1.0])
+    real = roots[np.abs(roots.imag) <= 1e-12 * np.maximum(np.abs(roots.real), 1.0)].real
+    on = real[(real / xi_end > 0) & (real / xi_end <= 1.0)]
+    if on.size == 0:
+        return None, None
+    xi = float(on[np.argmin(np.abs(on))])
+    return max(1, int(np.ceil(abs(xi) / abs(xi_end / steps) - 1e-12))), xi
+
+
+def _check_cells(packing, D, dxi, last, steps, skin):
+    """The cells after steps 1..last, (I + dxi D)^k H: area and widths against the limits."""
+    lam, Q = np.linalg.eigh(np.eye(2) + dxi * D)  # lam > 0: no flip up to step ``last``
+    k = np.arange(1, last + 1)
+    Fk = np.einsum("ij,kj,lj->kil", Q, lam[None, :] ** k[:, None], Q)
+    H = Fk @ packing.H
+    area = np.linalg.det(H)
+    widths = area[:, None] / np.linalg.norm(H[:, :, ::-1], axis=1)  # faces s1, s2 = const
+    solid = float(np.pi * np.sum(packing.r ** 2))
+    cutoff = 2.0 * float(packing.r.max()) + skin * float(packing.r.mean())
+    bad_area = np.flatnonzero(area < solid)
+    bad_width = np.flatnonzero(widths.min(axis=1) < cutoff)
+    first = min([*bad_area[:1], *bad_width[:1]], default=None)
+    if first is None:
+        return
+    where = f"step {first + 1} of {steps} (xi = {dxi * (first + 1):g})"
+    if bad_area.size and bad_area[0] == first:
+        raise ValueError(
+            f"{where}: the cell's area would be {area[first]:.4g} mm^2, less than its disks' "
+            f"own area {solid:.4g} mm^2 (solid fraction {solid / area[first]:.3f} > 1): the "
+            f"strain collapses the cell")
+    raise ValueError(
+        f"{where}: the cell would be {widths[first].min():.4g} mm wide, narrower than "
+        f"2 r_max + skin = {cutoff:.4g} mm: the strain collapses the cell")
 
 
 def run_rve(
@@ -72,55 +171,63 @@ def run_rve(
     want_tangent : bool
         Also compute the 3x3 tangent of the initial state (Voigt, engineering shear).
     progress : callable or None
-        Called once per finished step.
+        ``progress(k, row)`` after the initial equilibrium (k = 0) and each step k (row:
+        {column: value} of COLUMNS).
+
+    Raises
+    ------
+    ValueError
+        Bad arguments, or a path that flips or collapses the cell (:func:`check_path`).
+    RveError
+        The initial state or a step (after bisection) that does not reach equilibrium.
     """
     from taichi_gem.cell.batch import CellBatch
 
-    if steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {steps}")
-    if not np.isfinite(xi_end):
-        raise ValueError(f"--to must be finite, got {xi_end}")
-    d = np.asarray(direction, dtype=np.float64)
-    if d.shape != (3,) or not np.all(np.isfinite(d)):
-        raise ValueError(f"--strain needs three finite numbers E11,E22,E12, got {direction}")
-    D = np.array([[d[0], d[2]], [d[2], d[1]]])
+    D = strain_path(packing, direction, xi_end, steps, settings)
     batch = CellBatch([packing], params, settings)
     if params.cohesive:
         batch.bond_initial_contacts()
     rep = cell_solver.solve_step(batch, np.zeros((2, 2)))
-    if not rep.all_converged:
+    held = float(cell_solver.tolerance_of(batch, rep)[0])
+    if not (rep.all_converged and rep.residual[0] <= held):
         raise RveError(
             f"the initial packing does not reach equilibrium (residual {rep.residual[0]:.3g} "
-            f"of the mean contact force after {rep.iterations[0]} iterations)"
+            f"of the mean contact force, tolerance {held:.3g}, after {rep.iterations[0]} "
+            f"iterations)"
         )
     batch.commit()
     tangent = consistent_tangent(batch)[0] if want_tangent else None
-    rows = [_row(batch, 0.0, np.zeros((2, 2)), int(rep.iterations[0]), float(rep.residual[0]))]
+    rows = [_row(batch, 0.0, np.zeros((2, 2)), int(rep.iterations[0]), float(rep.residual[0]),
+                 held)]
+    if progress is not None:
+        progress(0, dict(zip(COLUMNS, rows[0])))
     dxi = xi_end / steps
     for k in range(1, steps + 1):
-        its, res = _advance(batch, D * dxi, max_bisections, k)
+        its, res, held = _advance(batch, D * dxi, max_bisections, k)
         xi = xi_end * k / steps
-        rows.append(_row(batch, xi, xi * D, its, res))
+        rows.append(_row(batch, xi, xi * D, its, res, held))
         if progress is not None:
-            progress(k)
+            progress(k, dict(zip(COLUMNS, rows[-1])))
     return RveResult(np.array(rows, dtype=np.float64), tangent, batch)
 
 
 def _advance(batch, dE, levels, k):
-    """Take the step dE, halving it on failure; returns (iterations, residual)."""
+    """Take the step dE, halving it on failure; returns (iterations, residual, tolerance):
+    the largest residual of its parts and the largest bound they were held to."""
     rep = cell_solver.solve_step(batch, dE)
-    if rep.all_converged:
+    held = float(cell_solver.tolerance_of(batch, rep)[0])
+    if rep.all_converged and rep.residual[0] <= held:
         batch.commit()
-        return int(rep.iterations[0]), float(rep.residual[0])
+        return int(rep.iterations[0]), float(rep.residual[0]), held
     batch.revert()
     if levels == 0:
         raise RveError(
             f"step {k} did not converge even after bisection (residual {rep.residual[0]:.3g} "
-            f"of the mean contact force, error bits {int(rep.error[0])})"
+            f"of the mean contact force, tolerance {held:.3g}, error bits {int(rep.error[0])})"
         )
-    i1, r1 = _advance(batch, 0.5 * dE, levels - 1, k)
-    i2, r2 = _advance(batch, 0.5 * dE, levels - 1, k)
-    return i1 + i2, max(r1, r2)
+    i1, r1, t1 = _advance(batch, 0.5 * dE, levels - 1, k)
+    i2, r2, t2 = _advance(batch, 0.5 * dE, levels - 1, k)
+    return i1 + i2, max(r1, r2), max(t1, t2)
 
 
 def write_curve(path, result: RveResult) -> None:

@@ -45,6 +45,14 @@ CYCLE_ESCAPES = 2
 PTC_GROW = 10.0  # shift growth after a step that did not lower the residual
 ESCAPE_AFTER = 4  # consecutive rejected steps before one is taken regardless
 PTC_MAX = 1e3  # largest shift (x kn): steps of about residual / (1000 kn)
+# rounding of one contact force from its branch vector, in units of eps kn 2 r_max: the
+# allowance of a loaded cell whose 100 eps kn L would admit more than tol_stall of its mean
+# contact force (float32; measured: float32 cells of 200-25,600 disks reach 1-2.2 units,
+# docs/cell_solver.md "The float32 equilibrium floor")
+CONTACT_ROUNDING = 10.0
+# a cell is loaded when its mean contact force exceeds this times kn r_mean (an overlap of
+# 1e-6 of the mean radius); below, its forces are balanced to 100 eps kn L (stress-free)
+LOADED = 1e-6
 
 
 @dataclass
@@ -68,6 +76,37 @@ class StepReport:
 
 
 # --------------------------------------------------------------------------- solve
+
+
+def rounding_allowance(batch) -> np.ndarray:
+    """(C,) the force (N) the equilibrium test adds to tol_eq x the mean contact force.
+
+    ``batch.force_noise`` = 100 eps kn L, the rounding of forces from positions that are
+    fractions of a cell of size L (so that a stress-free cell converges too), except in a
+    loaded cell (mean contact force above ``LOADED`` kn r_mean) where that would admit more
+    than ``tol_stall`` of the mean contact force: there (float32: 100 eps kn L is 4-40 % of
+    the mean force of the shipped cells at 0.2 MPa) the rounding of one contact force from
+    its branch vector, ``CONTACT_ROUNDING`` eps kn 2 r_max, which Newton's fluctuations
+    resolve. In float64 the exception needs a cell wider than 2e4 mean radii: the allowance
+    is 100 eps kn L for every float64 cell. Uses the batch's last residual parts.
+    """
+    b = batch
+    contact = CONTACT_ROUNDING * float(np.finfo(b.npf).eps) * b.kn_np * 2.0 * b.rmax_np
+    loaded = b.fscale_np > LOADED * b.kn_np * b.rmean_np
+    coarse = loaded & (b.force_noise > b.settings.tol_stall * b.fscale_np)
+    return np.where(coarse, contact, b.force_noise)
+
+
+def tolerance_of(batch, report) -> np.ndarray:
+    """(C,) the bound each cell's ``report.residual`` was held to (same scale: the largest
+    disk residual over the mean contact force): tol_eq + :func:`rounding_allowance` over the
+    mean contact force, or tol_stall for a cell accepted loose (``ERR_LOOSE``). Call right
+    after a solve of the whole batch (it reads the batch's last residual parts)."""
+    b = batch
+    st = b.settings
+    scale = np.where(b.fscale_np > 0, b.fscale_np, b.kn_np * b.rmean_np)
+    held = (st.tol_eq * b.fscale_np + rounding_allowance(b)) / scale
+    return np.where((report.error & kn_.ERR_LOOSE) != 0, st.tol_stall, held)
 
 
 def _damp(cells, sigma) -> None:
@@ -116,7 +155,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
     if predictor is not None:
         predicted = _apply_predictor(b, act, predictor, ratio, bad)
     for it in range(st.max_newton + 1):
-        done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + b.force_noise)
+        done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + rounding_allowance(b))
         resid[act] = ratio[act]
         history.append(np.where(act, ratio, np.nan))
         b.last_history.append((ratio.copy(), sigma.copy(), act.copy()))

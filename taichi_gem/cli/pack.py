@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 import sys
-from pathlib import Path
+
+from taichi_gem.cli.outputs import check_output_file
 
 
 def add_arguments(parser) -> None:
@@ -56,23 +57,13 @@ def add_arguments(parser) -> None:
                         help="no progress bar (there is none when stderr is not a terminal)")
 
 
-def _check_out(out) -> None:
-    """The output file can be written: not a folder, no file where a folder must be."""
-    path = Path(out)
-    if path.is_dir():
-        raise ValueError(f"--out {out} is a folder; give the packing file's name")
-    for parent in path.parents:
-        if parent.exists() and not parent.is_dir():
-            raise ValueError(f"--out {out}: {parent} is a file, not a folder")
-
-
 def _validate(args) -> None:
     """One-line ValueErrors for bad flag combinations and values (before Taichi starts)."""
     from taichi_gem.packing.generate import MAX_DISKS, MAX_ITERATIONS
 
     if not args.out:
         raise ValueError("--out FILE is required")
-    _check_out(args.out)
+    check_output_file("--out", args.out)
     if (args.n is None) == (args.source is None):
         raise ValueError("give exactly one of --n N (new packing) or --from FILE (sub-cell)")
     if args.n is not None:
