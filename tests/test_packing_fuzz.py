@@ -44,7 +44,7 @@ def _outcome(path):
 def test_arbitrary_bytes(tmp_path, data):
     f = tmp_path / "p.csv"
     f.write_bytes(data)
-    _outcome(f)
+    assert isinstance(_outcome(f), (Packing, PackingError))
 
 
 @FAST
@@ -52,7 +52,7 @@ def test_arbitrary_bytes(tmp_path, data):
 def test_arbitrary_text(tmp_path, text):
     f = tmp_path / "p.csv"
     f.write_text(text, encoding="utf-8")
-    _outcome(f)
+    assert isinstance(_outcome(f), (Packing, PackingError))
 
 
 @st.composite
@@ -84,7 +84,7 @@ def mutated(draw):
 def test_mutated_valid_files(tmp_path, text):
     f = tmp_path / "p.csv"
     f.write_text(text, encoding="utf-8", errors="surrogatepass")
-    _outcome(f)
+    assert isinstance(_outcome(f), (Packing, PackingError))
 
 
 def test_byte_order_mark_is_accepted(tmp_path):

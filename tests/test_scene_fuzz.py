@@ -36,15 +36,19 @@ toml_values = st.recursive(
 
 
 def _one_line_or_scene(read):
-    """Call ``read``; the property: a Scene, or a ValueError of one line."""
+    """Call ``read``; returns the Scene, or the message of the ValueError it raised (any
+    other exception fails the test)."""
     try:
-        out = read()
+        return read()
     except ValueError as exc:
-        msg = str(exc)
-        assert msg and "\n" not in msg and "\r" not in msg, repr(msg)
-        return None
-    assert isinstance(out, Scene), type(out)
-    return out
+        return str(exc)
+
+
+def _is_scene_or_one_line(out) -> bool:
+    """The property: a Scene, or a non-empty message of one line."""
+    if isinstance(out, str):
+        return bool(out) and "\n" not in out and "\r" not in out
+    return isinstance(out, Scene)
 
 
 def _toml_literal(v) -> str:
@@ -77,7 +81,8 @@ def test_toml_ish_text_reads_to_a_scene_or_one_line(tmp_path, lines, bom):
     path = tmp_path / "fuzz.toml"
     path.write_bytes((b"\xef\xbb\xbf" if bom else b"") + "\n".join(lines).encode("utf-8",
                                                                                  "surrogatepass"))
-    _one_line_or_scene(lambda: load_scene(path))
+    out = _one_line_or_scene(lambda: load_scene(path))
+    assert _is_scene_or_one_line(out), repr(out)
 
 
 @SETTINGS
@@ -85,7 +90,8 @@ def test_toml_ish_text_reads_to_a_scene_or_one_line(tmp_path, lines, bom):
 def test_arbitrary_bytes_read_to_a_scene_or_one_line(tmp_path, data):
     path = tmp_path / "bytes.toml"
     path.write_bytes(data)
-    _one_line_or_scene(lambda: load_scene(path))
+    out = _one_line_or_scene(lambda: load_scene(path))
+    assert _is_scene_or_one_line(out), repr(out)
 
 
 def _mutated(data, where, action, value, new_key):
@@ -117,7 +123,8 @@ def test_mutated_valid_scenes_parse_to_a_scene_or_one_line(tmp_path, edits):
     data = VALID
     for where, action, value, new_key in edits:
         data = _mutated(data, where, action, value, new_key)
-    _one_line_or_scene(lambda: parse_scene(data, "fuzz.toml", tmp_path))
+    out = _one_line_or_scene(lambda: parse_scene(data, "fuzz.toml", tmp_path))
+    assert _is_scene_or_one_line(out), repr(out)
 
 
 def test_the_unmutated_scene_parses():
