@@ -277,3 +277,38 @@ def test_the_run_command_with_one_worker_and_its_errors(cluster, bonded_alone, t
         assert main(["run", str(scene), "--out", str(tmp_path / "bad")] + args) == 2, args
         err = capsys.readouterr().err.strip().splitlines()
         assert err == [line], err
+
+
+# ------------------------------------------------------------------ batch independence
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "cell/solver.py equilibrate sets `escape = worse & (rejected >= ESCAPE_AFTER)` for "
+    "every cell, also for one whose Krylov solve failed in that iteration while another "
+    "cell of the batch stepped: the cell loses its pending escape, which it keeps alone; "
+    "keeping it (escape = (escape & ~go) | new escapes, the bookkeeping on the new ones "
+    "only) makes this pass (docs/distributed.md)"))
+def test_a_cell_has_the_same_bits_alone_and_beside_another(ti_runtime):
+    """Two cells of the reduced biaxial (max_newton 20, in load step 11), stored in
+    tests/data/two_cells_escape.npz, solved under two trials of their load step: cell 0
+    alone in its batch and beside cell 1 must end with the same bits. It is what sharding
+    needs of the cells (and what one batch's results need too)."""
+    from taichi_gem.cell.batch import CellBatch
+    from taichi_gem.cell.params import ContactParams, SolverSettings
+    from taichi_gem.coupling.fe2 import batch_tangent, solve_batch
+    from taichi_gem.packing.disks import Packing
+
+    with np.load(Path(__file__).parent / "data" / "two_cells_escape.npz") as z:
+        data = {k: z[k] for k in z.files}
+    state = {k[6:]: v for k, v in data.items() if k.startswith("state/")}
+    pk = Packing(data["x"], data["r"], data["cell"], {})
+    params = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
+    settings = SolverSettings(**json.loads(str(data["settings"])))
+    stress = []
+    for cells, part in ((2, state), (1, split_state(state, [(0, 1)], [pk.n, pk.n])[0])):
+        b = CellBatch([pk] * cells, params, settings)
+        b.load_state(part)
+        for dE in (data["dE1"], data["dE2"]):
+            rep = solve_batch(b, np.ascontiguousarray(dE[:cells]), give_up=0)
+            if rep.all_converged:
+                batch_tangent(b)
+        stress.append(b.stress_voigt()[0])
+    assert np.array_equal(stress[0], stress[1]), stress

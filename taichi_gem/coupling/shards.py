@@ -59,6 +59,9 @@ OPTIONAL = ("sens", "sens_ok")
 # how long a worker may take to start (a process, Python, Taichi), s: past it the cluster
 # is taken to lack what the worker asks for (a pending actor waits for ever otherwise)
 START_TIMEOUT_S = 300.0
+# how long a pool waits for the CPUs (GPUs) of actors that were just stopped, s (Ray gives
+# them back asynchronously)
+FREE_WAIT_S = 10.0
 
 
 class WorkerLost(ConnectionError):
@@ -407,13 +410,21 @@ class Workers:
         self._check_arch()
 
     def _check_resources(self, n_new: int, gpus: int) -> None:
-        """The cluster has a free CPU (and GPU) for each of ``n_new`` workers to start."""
-        free = ray.available_resources()
+        """The cluster has a free CPU (and GPU) for each of ``n_new`` workers to start
+        (waiting up to :data:`FREE_WAIT_S` for what actors just stopped give back)."""
         where = f" at {self.address}" if self.address else ""
-        for kind, need in (("CPU", n_new), ("GPU", n_new * gpus)):
-            if need and free.get(kind, 0) < need:
+        deadline = time.monotonic() + FREE_WAIT_S
+        while True:
+            free = ray.available_resources()
+            short = [(kind, need) for kind, need in (("CPU", n_new), ("GPU", n_new * gpus))
+                     if need and free.get(kind, 0) < need]
+            if not short:
+                return
+            if time.monotonic() > deadline:
+                kind, need = short[0]
                 raise ValueError(f"the Ray cluster{where} has {free.get(kind, 0):g} free "
                                  f"{kind}s, fewer than the {need} workers to start (one each)")
+            time.sleep(0.2)
 
     def _check_arch(self) -> None:
         """Every worker runs the backend the driver resolved ``arch`` to (where the driver
