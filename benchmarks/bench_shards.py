@@ -102,8 +102,8 @@ def main():
     write_packing(tmp / "cell.csv", pk)
     scene = scene_of(tmp / "cell.csv", args.steps, nx, ny)
     stop = args.stop_after
-    ray.init(num_cpus=sum(args.workers), include_dashboard=False, log_to_driver=False,
-             logging_level=logging.WARNING)
+    ray.init(address="local", num_cpus=sum(args.workers), include_dashboard=False,
+             log_to_driver=False, logging_level=logging.WARNING)
     pools, starts = {}, {}
     for n in args.workers:
         pools[n] = Workers(n)

@@ -30,7 +30,7 @@ def cluster():
     """Six logical CPUs: one per worker, for the pair of the module, a pool of three and
     one of one beside it (the workers of these small batches wait on each other more than
     they compute)."""
-    ray.init(num_cpus=6, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=6, include_dashboard=False, log_to_driver=False,
              logging_level=logging.WARNING)
     yield
     ray.shutdown()

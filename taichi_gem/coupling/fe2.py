@@ -423,7 +423,8 @@ class CellMaterial:
         return batch_tangent(self.batch)
 
     def cell_snapshot(self, gp: int) -> dict:
-        """The state of the cell of Gauss point ``gp`` (:func:`taichi_gem.io.probes.cell_snapshot`)."""
+        """The state of the cell of Gauss point ``gp``
+        (:func:`taichi_gem.io.probes.cell_snapshot`)."""
         return cell_snapshot(self.batch, gp)
 
     def commit(self) -> None:

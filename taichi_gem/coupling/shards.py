@@ -9,20 +9,23 @@ a GPU backend) start at the first batch and serve every batch of the pool after 
 :class:`ShardedMaterial`: the coupling's :class:`~taichi_gem.coupling.fe2.CellMaterial`
 (stresses, tangents, fallbacks, rescue, trial log: the same code) over a
 :class:`ShardedBatch`, the batch seen whole. Worker k owns the contiguous block of Gauss
-points ``blocks[k]``; a trial fans the step strain out and gathers the reports, stresses
-and tangents in Gauss-point order (two fan-outs: the solve, then the tangent once every
-shard has converged), ``commit`` / ``revert`` / the rescue's settings fan out, and
+points ``blocks[k]``; a trial fans the step strain out and gathers the reports and
+stresses in Gauss-point order, and the tangents in a second fan-out when the macro Newton
+asks for them (after every shard has converged), ``commit`` / ``revert`` / the rescue's
+settings fan out, and
 ``state_dict`` / ``load_state`` convert between the shards and the layout of one batch
 (:func:`merged_states`, :func:`split_state`), so a checkpoint does not depend on the
 number of workers.
 
-Nothing a cell computes depends on the other cells of its batch, so on the CPU backend
-the sharded run gives the bits of the single-process one, with one exception that the
-cells' solver makes: a trial that fails stops each shard at its own first failure
-(``give_up``, :func:`taichi_gem.cell.solver.solve_step`), where one batch stops every cell
-at the batch's first; when cells of two shards were sub-stepping in such a trial, the
-cells that one batch would have abandoned go on in their shard, and their kept paths, hence
-the later trials of that load step, can differ (docs/distributed.md, "What is the same").
+A cell's arithmetic does not depend on the other cells of its batch, so on the CPU
+backend the sharded run gives the bits of the single-process one, except where the cells'
+solver couples its cells (docs/distributed.md, "What is the same"): a trial that fails
+stops each shard at its own first failure (``give_up``,
+:func:`taichi_gem.cell.solver.solve_step`), where one batch stops every cell at the
+batch's first, so when cells of two shards were sub-stepping the cells that one batch
+would have abandoned go on in their shard (counted: :attr:`ShardedBatch.stopped_apart`);
+and the Newton loop's escape flag of a cell whose Krylov solve failed depends on whether
+another cell of its batch stepped (``tests/test_shards.py``, a strict xfail).
 
 A worker that dies raises :class:`WorkerLost` (one line: the worker, its Gauss points, its
 process) at the next fan-out; the pool replaces dead actors when it builds its next batch.
@@ -391,7 +394,9 @@ class Workers:
         if not ray.is_initialized():
             quiet = dict(log_to_driver=False, logging_level=logging.WARNING)
             if self.address is None:
-                ray.init(num_cpus=self.n, include_dashboard=False, **quiet)
+                # a new local cluster, even where another one runs (ray start) or
+                # RAY_ADDRESS names one: --workers without --ray-address is this machine's
+                ray.init(address="local", num_cpus=self.n, include_dashboard=False, **quiet)
             else:
                 ray.init(address=self.address, **quiet)
             self._owns_ray = True
@@ -447,8 +452,9 @@ class Workers:
 
     def close(self) -> None:
         """Stop the actors (and the local cluster this pool started)."""
-        for a in self.actors:
-            ray.kill(a)
+        if ray.is_initialized():
+            for a in self.actors:
+                ray.kill(a)
         self.actors, self.places = [], []
         if self._owns_ray and ray.is_initialized():
             ray.shutdown()
