@@ -280,17 +280,12 @@ def test_the_run_command_with_one_worker_and_its_errors(cluster, bonded_alone, t
 
 
 # ------------------------------------------------------------------ batch independence
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "cell/solver.py equilibrate sets `escape = worse & (rejected >= ESCAPE_AFTER)` for "
-    "every cell, also for one whose Krylov solve failed in that iteration while another "
-    "cell of the batch stepped: the cell loses its pending escape, which it keeps alone; "
-    "keeping it (escape = (escape & ~go) | new escapes, the bookkeeping on the new ones "
-    "only) makes this pass (docs/distributed.md)"))
 def test_a_cell_has_the_same_bits_alone_and_beside_another(ti_runtime):
     """Two cells of the reduced biaxial (max_newton 20, in load step 11), stored in
     tests/data/two_cells_escape.npz, solved under two trials of their load step: cell 0
-    alone in its batch and beside cell 1 must end with the same bits. It is what sharding
-    needs of the cells (and what one batch's results need too)."""
+    alone in its batch and beside cell 1 must end with the same bits (cell 0's Krylov solve
+    fails in an iteration where cell 1 steps: it keeps its pending escape, as alone). It is
+    what sharding needs of the cells, and what one batch's results need too."""
     from taichi_gem.cell.batch import CellBatch
     from taichi_gem.cell.params import ContactParams, SolverSettings
     from taichi_gem.coupling.fe2 import batch_tangent, solve_batch

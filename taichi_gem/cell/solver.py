@@ -155,7 +155,8 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
     if predictor is not None:
         predicted = _apply_predictor(b, act, predictor, ratio, bad)
     for it in range(st.max_newton + 1):
-        done = act & (b.resmax_np <= st.tol_eq * b.fscale_np + rounding_allowance(b))
+        # a non-finite residual is never done (its largest disk residual reads 0)
+        done = act & ~bad & (b.resmax_np <= st.tol_eq * b.fscale_np + rounding_allowance(b))
         resid[act] = ratio[act]
         history.append(np.where(act, ratio, np.nan))
         b.last_history.append((ratio.copy(), sigma.copy(), act.copy()))
@@ -234,10 +235,13 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
         # is not an equilibrium: restart from Newton and take the next step regardless
         rejected[worse] += 1
         rejected[go & ~worse] = 0
-        escape = worse & (rejected >= ESCAPE_AFTER)
-        escapes[escape] += 1
-        sigma[escape] = st.ptc_min
-        rejected[escape] = 0
+        # a cell without a step this iteration (its Krylov solve failed) keeps its flag:
+        # a cell's iteration must not depend on whether other cells of its batch stepped
+        fresh = worse & (rejected >= ESCAPE_AFTER)
+        escape = (escape & ~go) | fresh
+        escapes[fresh] += 1
+        sigma[fresh] = st.ptc_min
+        rejected[fresh] = 0
         better = go & ~worse
         gain = b.merit_np[better] / np.maximum(merit[better], 1e-300)
         sigma[better] = np.maximum(sigma[better] * gain, st.ptc_min)

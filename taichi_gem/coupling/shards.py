@@ -23,9 +23,7 @@ solver couples its cells (docs/distributed.md, "What is the same"): a trial that
 stops each shard at its own first failure (``give_up``,
 :func:`taichi_gem.cell.solver.solve_step`), where one batch stops every cell at the
 batch's first, so when cells of two shards were sub-stepping the cells that one batch
-would have abandoned go on in their shard (counted: :attr:`ShardedBatch.stopped_apart`);
-and the Newton loop's escape flag of a cell whose Krylov solve failed depends on whether
-another cell of its batch stepped (``tests/test_shards.py``, a strict xfail).
+would have abandoned go on in their shard (counted: :attr:`ShardedBatch.stopped_apart`).
 
 A worker that dies raises :class:`WorkerLost` (one line: the worker, its Gauss points, its
 process) at the next fan-out; the pool replaces dead actors when it builds its next batch.
