@@ -7,19 +7,22 @@ import numpy as np
 import pytest
 
 from cells import brute_force_contacts, jammed_hex
-from conftest import tol
+from conftest import F64, eps_tol, force_tol, tol
 from taichi_gem.cell.assemble import cell_ks, direct_increment
 from taichi_gem.packing.disks import Packing, hexagonal_packing
 from taichi_gem.cell.params import ContactParams, SolverSettings
 from taichi_gem.cell import contacts
 from taichi_gem.cell import solver as cell_solver
-from taichi_gem.cell.tangent import consistent_tangent
+from taichi_gem.cell.tangent import TANGENT_RTOL_EPS, consistent_tangent
 
 U11 = np.array([[1.0, 0.0], [0.0, 0.0]])
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
 U12 = np.array([[0.0, 0.5], [0.5, 0.0]])  # engineering unit shear
 UNITS = (U11, U22, U12)
 TIGHT = SolverSettings(tol_eq=1e-11, tangent_rtol=1e-12)
+# the Krylov solves' relative residual floor: 1e-12 in float64; in float32 the tangent's
+# TANGENT_RTOL_EPS eps (1.2e-4), what float32 BiCGSTAB resolves on these cells
+KRYLOV_FLOOR = eps_tol(1e-12, TANGENT_RTOL_EPS)
 
 
 def batch_of(packings, params=ContactParams(), settings=TIGHT, **kw):
@@ -36,7 +39,13 @@ def equilibrated(packings, params=ContactParams(), settings=TIGHT, **kw):
     return b
 
 
-def fd_tangent(b, h=1e-6, cell=0):
+# central-difference strain step: in float32 the stresses carry the equilibrium floor
+# (about 1e-4 of the force), so the step is 1e-4, where that gives 1e-4 of C (the
+# truncation error, 0.25 h^2 relative on these cells, is 1e-9 there)
+FD_STEP = tol(1e-6, 1e-4)
+
+
+def fd_tangent(b, h=FD_STEP, cell=0):
     """Central finite differences of Sigma (Voigt) for the three unit strains."""
     C = np.zeros((3, 3))
     for a, U in enumerate(UNITS):
@@ -114,14 +123,14 @@ def test_the_two_bicgstab_forms_give_the_same_bits(ti_runtime, monkeypatch):
         op = krylov.StiffnessOperator(b, "KT", b.settings.reg)
         runs = []
         for maxit in (3, 500):
-            kr = krylov.bicgstab(b, op, b.res, b.work["x"], mask, 1e-12, maxit)
+            kr = krylov.bicgstab(b, op, b.res, b.work["x"], mask, KRYLOV_FLOOR, maxit)
             runs.append((kr.iterations, kr.relres, kr.converged, b.work["x"].to_numpy()))
         contacts.set_step(b, np.zeros((2, 2)), np.ones(3, bool))
         rep = cell_solver.solve_step(b, -1e-3 * U22 + 1e-3 * U12)
         out[form] = runs, (rep.iterations, rep.krylov_iterations, b.stress_voigt(),
                            b.contact_counts(), consistent_tangent(b))
     short, full = out["disks"][0]
-    assert not short[2].any() and full[2][2] and full[1][2] <= 1e-12, full
+    assert not short[2].any() and full[2][2] and full[1][2] <= KRYLOV_FLOOR, full
     assert np.all(short[0][mask] == 3) and np.all(short[0][~mask] == 0), short[0]
     for a, c in zip([*out["disks"][0], out["disks"][1]], [*out["cells"][0], out["cells"][1]]):
         for x, y in zip(a, c):
@@ -165,6 +174,9 @@ def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
     from taichi_gem.packing.disks import read_packing
 
     Cs = []
+    # starved cells: both in float64; in float32 the 48-disk cell's 20 iterations reach the
+    # float32 floor (KRYLOV_FLOOR), so only the shipped cell needs the LU
+    starved = np.array([True, F64])
     for starve in (False, True):
         b = equilibrated([read_packing(default_packing_path()), jammed_hex(8, 6, seed=8)],
                          ContactParams(kn=50.0, kt=35.0, phi_deg=25.0))
@@ -174,9 +186,9 @@ def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
             # 20 iterations for the tangent, and the LU on (settings.tangent_lu)
             b.settings = replace(b.settings, max_krylov=1, tangent_lu=True)
         Cs.append(consistent_tangent(b))
-        assert (b.err_np & ERR_KRYLOV).max() == 0 and np.all(b.tangent_relres <= 1e-12), \
+        assert (b.err_np & ERR_KRYLOV).max() == 0 and np.all(b.tangent_relres <= KRYLOV_FLOOR), \
             f"starved={starve}: relres {b.tangent_relres}"
-        assert np.all(b.tangent_direct == starve), f"direct solves: {b.tangent_direct}"
+        assert np.all(b.tangent_direct == (starve & starved)), f"direct solves: {b.tangent_direct}"
     err = np.abs(Cs[1] - Cs[0]).max() / np.abs(Cs[0]).max()
     assert err < tol(1e-9, 1e-4), f"LU tangent differs from the Krylov one by {err:.2e}"
 
@@ -199,10 +211,17 @@ def test_contacts_and_stress_match_a_brute_force_search(ti_runtime):
         res[i] -= f
         res[j] += f
     S /= abs(np.linalg.det(H))
-    assert np.allclose(np.sort(con["N"]), np.sort([c[3] for c in ref]), rtol=1e-9, atol=1e-14)
-    assert np.allclose(b.stress()[0], S, rtol=1e-9, atol=1e-14), f"{b.stress()[0]} vs {S}"
     fmean = np.mean([c[3] for c in ref])
-    assert np.abs(res).max() < 1e-9 * fmean, f"equilibrium (40) violated: {np.abs(res).max():.2e} N"
+    r_max = b.r_np.max()
+    # float32: each N to the rounding of a contact force, stress and balance to the
+    # equilibrium floor relative to the mean force (float64: 1e-14 N, 1e-9)
+    assert np.allclose(np.sort(con["N"]), np.sort([c[3] for c in ref]), rtol=1e-9,
+                       atol=force_tol(1e-14, kn, r_max))
+    rel = force_tol(1e-9, kn, r_max, fmean)
+    assert np.allclose(b.stress()[0], S, rtol=rel, atol=tol(1e-14, rel * np.abs(S).max())), \
+        f"{b.stress()[0]} vs {S}"
+    assert np.abs(res).max() < force_tol(1e-9, kn, r_max, fmean) * fmean, \
+        f"equilibrium (40) violated: {np.abs(res).max():.2e} N"
 
 
 # ------------------------------------------------------------------ invariants
@@ -214,7 +233,7 @@ def test_equilibrium_and_symmetry_at_every_converged_step(ti_runtime):
         res = np.linalg.norm(b.res.to_numpy(), axis=1).max()
         con = b.contacts(0)
         fbar = np.hypot(con["N"], con["T"]).mean()
-        limit = 1e-11 * fbar + b.force_noise[0]
+        limit = 1e-11 * fbar + cell_solver.rounding_allowance(b)[0]  # the solver's criterion
         assert res <= limit, f"step {k}: residual {res:.2e} N vs criterion {limit:.2e} N"
         # Sigma (34) is symmetric up to the overlap term: with moment balance of every
         # disk, sum_c l x f = -sum_c delta_c T_c (the arms are r_i, r_j, not |l|)
@@ -225,7 +244,10 @@ def test_equilibrium_and_symmetry_at_every_converged_step(ti_runtime):
         area = abs(np.linalg.det((np.eye(2) + b.dE_np[0]) @ b.H0_np[0]))
         skew = S[0, 1] - S[1, 0]
         expect = -np.sum(delta * con["T"]) / area
-        assert abs(expect) > 0 and abs(skew - expect) < 1e-9 * np.abs(S).max(), \
+        # float32 balances moments only to its floor, far above the overlap term (7 eps of
+        # S here): there the check is Sigma symmetric to the floor
+        floor = force_tol(1e-9, b.kn_np[0], b.r_np.max(), fbar)
+        assert abs(expect) > 0 and abs(skew - expect) < floor * np.abs(S).max(), \
             f"step {k}: skew part {skew:.3e} vs overlap term {expect:.3e}"
         b.commit()
 
@@ -328,7 +350,11 @@ def test_rigid_wrap_of_a_disk_changes_nothing(ti_runtime):
     x[3] += p.cell * np.array([1.0, -2.0])
     b1 = equilibrated([p])
     b2 = equilibrated([Packing(x, p.r, p.cell)])
-    assert np.allclose(b1.stress(), b2.stress(), rtol=1e-10, atol=1e-14)
+    # float32: two solves from positions rounded differently, each to the equilibrium floor
+    con = b1.contacts(0)
+    rel = force_tol(1e-10, b1.kn_np[0], p.r.max(), np.hypot(con["N"], con["T"]).mean())
+    assert np.allclose(b1.stress(), b2.stress(), rtol=rel,
+                       atol=tol(1e-14, rel * np.abs(b1.stress()).max()))
 
 
 # ------------------------------------------------------------------ friction and bonds
@@ -343,8 +369,10 @@ def test_sliding_contacts_carry_exactly_tan_phi_times_N(ti_runtime):
         con = b.contacts(0)
         s = con["status"] == 2
         slid += int(s.sum())
-        assert np.allclose(np.abs(con["T"][s]), mu * con["N"][s], rtol=1e-13, atol=0)
-        assert np.all(np.abs(con["T"]) <= mu * con["N"] * (1 + 1e-13)), "outside the Coulomb cone"
+        # float32: mu and mu N each rounded once
+        assert np.allclose(np.abs(con["T"][s]), mu * con["N"][s], rtol=eps_tol(1e-13, 4), atol=0)
+        assert np.all(np.abs(con["T"]) <= mu * con["N"] * (1 + eps_tol(1e-13, 4))), \
+            "outside the Coulomb cone"
         b.commit()
     assert slid > 0, "the shear path never made a contact slide"
 
@@ -434,6 +462,10 @@ def test_bad_inputs_are_refused(ti_runtime):
         cell_solver.solve_step(b, np.array([[0.0, 1e-3], [0.0, 0.0]]))
 
 
+@pytest.mark.float64_only(
+    "the perturbation must stay below 1e-6 mm (at 1e-5 sliding contacts change status: "
+    "2.6e-2 off in float64), and there float32 residuals, rounded to eps kn 2 r_max, give "
+    "a difference quotient no better than 8e-3 (measured at 1e-6) against the 1e-6 checked")
 def test_exact_jacobian_matches_finite_differences_with_sliding_contacts(ti_runtime):
     from taichi_gem.cell import solver
     from taichi_gem.cell.krylov import StiffnessOperator
@@ -491,7 +523,8 @@ def test_assembled_ks_agrees_with_the_kernels_on_sliding_contacts(ti_runtime, sl
     kernel = b.work["q"].to_numpy().astype(np.float64).ravel()
     twin = cell_ks(b, 0) @ v.ravel()
     err = np.abs(kernel - twin).max() / np.abs(twin).max()
-    assert err < 1e-12, f"K_S v: kernels vs assembled, rel err {err:.2e}"
+    # float32: the kernels' K_S v sums a disk's few contact terms in float32
+    assert err < eps_tol(1e-12, 10), f"K_S v: kernels vs assembled, rel err {err:.2e}"
 
 
 def test_checkpoint_restores_a_run_bitwise(ti_runtime):
@@ -527,8 +560,11 @@ def test_commit_and_revert_act_per_cell(ti_runtime):
     S1 = b.stress().copy()
     b.commit(cells=[0])
     b.revert(cells=[1])
-    # committing folds du into s (rounding only): the stress is the trial's to 1e-12
-    assert np.allclose(b.stress()[0], S1[0], rtol=0, atol=1e-12 * np.abs(S1[0]).max()), \
+    # committing folds du into s (rounding only): the stress is the trial's to 1e-12; in
+    # float32 positions, fractions of the cell, move by eps L: forces by eps kn L
+    con = b.contacts(0)
+    folded = eps_tol(1e-12, 1, b.kn_np[0] * a.cell.max() / np.hypot(con["N"], con["T"]).mean())
+    assert np.allclose(b.stress()[0], S1[0], rtol=0, atol=folded * np.abs(S1[0]).max()), \
         f"committed cell changed its stress: {b.stress()[0]} vs {S1[0]}"
     assert np.array_equal(b.stress()[1], S0[1]), "reverted cell is back at its committed state"
     assert np.allclose(b.H0_np[0], (np.eye(2) - 5e-4 * U22) @ a.H) and np.allclose(b.H0_np[1], c.H)
@@ -570,7 +606,7 @@ def test_step_cap_limits_each_disk(ti_runtime):
     du = b.du.to_numpy()
     cap = 0.05 * b.r_np[0]
     assert np.allclose(du[0], [0.6 * cap, 0.8 * cap, -cap], rtol=1e-12), du[0]
-    assert np.array_equal(du[1], dx[1]) and np.all(du[2:] == 0)
+    assert np.array_equal(du[1], dx[1].astype(b.npf)) and np.all(du[2:] == 0)
 
 
 # ------------------------------------------------------------------ relaxation fallback
@@ -630,7 +666,10 @@ def test_stalled_cell_within_tol_stall_is_accepted_and_flagged(ti_runtime):
     from taichi_gem.cell.kernels.neighbors import ERR_LOOSE, ERR_NOT_CONVERGED
 
     pk = jammed_hex(4, 4, seed=3)
-    for tol_stall, ok in ((1.0, True), (1e-8, False)):
+    # float32: a tol_stall above 100 eps kn L of the mean force (3.6e-3 on this cell) gives
+    # the cell the stress-free allowance (solver.rounding_allowance), which the affine trial
+    # already meets: the default 1e-3 there
+    for tol_stall, ok in ((tol(1.0, 1e-3), True), (1e-8, False)):
         st = SolverSettings(max_newton=1, max_relax=0, tol_stall=tol_stall)
         b = equilibrated([pk], ContactParams(50, 35, 25), SolverSettings())
         b.settings = st

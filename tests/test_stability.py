@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from cells import jammed_hex
+from conftest import eps_tol
 from taichi_gem.packing.disks import Packing, hexagonal_packing, read_packing
 from taichi_gem.cell.params import ContactParams, SolverSettings
 from taichi_gem.cell import contacts
@@ -22,6 +23,13 @@ from taichi_gem.cell import solver as cell_solver
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
 U12 = np.array([[0.0, 0.5], [0.5, 0.0]])
 MIXED = np.array([[1.0, 0.5], [0.5, -0.5]])  # extension, compression and shear at once
+# the tests whose scenario needs FIRE with the old mass to stall
+OLD_MASS = pytest.mark.float64_only(
+    "the scenario needs FIRE with the old mass (relax_mass_floor = 0) to stall: in float32 "
+    "that mass of a disk with one contact is regularised only by reg = 1e-9 kn, below eps, "
+    "its inverse overflows and FIRE goes non-finite (the cell is flagged ERR_NONFINITE); "
+    "with a mass floor of 1e-5 to 1e-3 kn the float32 cells converge without the restarts "
+    "or sub-steps under test (measured)")
 
 
 def _batch(packings, params=ContactParams(), settings=SolverSettings(tol_eq=1e-8), **kw):
@@ -50,6 +58,25 @@ def _converged_or_flagged(b, rep, what):
     return not bad.any()
 
 
+def test_a_cell_gone_non_finite_is_never_reported_converged(ti_runtime):
+    """A trial whose every disk has a NaN displacement: every residual is NaN, so the
+    largest disk residual reads 0 (max ignores NaN), which passed the equilibrium test (the
+    swollen cell of the next test did so in float32, its FIRE with the old mass gone
+    non-finite). It must be not converged, with ERR_NONFINITE and ERR_NOT_CONVERGED."""
+    from taichi_gem.cell.kernels.neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+
+    b = _batch([jammed_hex(4, 4, seed=3)])
+    assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
+    b.commit()
+    du = b.du.to_numpy()
+    du[:, 0] = np.nan
+    b.du.from_numpy(du)
+    rep = cell_solver.equilibrate(b)
+    assert not rep.converged[0], rep
+    assert rep.error[0] & ERR_NONFINITE and rep.error[0] & ERR_NOT_CONVERGED, rep.error
+
+
+@OLD_MASS
 def test_near_singular_cell_collapses_by_restarts_and_reverts_bitwise(ti_runtime):
     """The shipped 200-disk cell (0.2 MPa) swollen by 0.3 %: a fifth of its contacts open
     and the rest are close to a mechanism; it must collapse to a new arrangement at about
@@ -91,6 +118,7 @@ def test_near_singular_cell_collapses_by_restarts_and_reverts_bitwise(ti_runtime
     assert rep.all_converged and rep.relaxation_steps[0] > 0 and rep.residual[0] <= 1e-8, rep
 
 
+@OLD_MASS
 def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     """The macro model's last resort at the bisection floor (CellMaterial.escalate, the
     ``on_floor`` of macro.solve_path): the swollen cell above fails as a Gauss point
@@ -135,6 +163,7 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     assert two.rescue_stage == -1 and two.batch.settings is own
 
 
+@OLD_MASS
 def test_fe2_rescue_lets_a_cell_without_equilibrium_flow_with_its_error_stated(ti_runtime):
     """The last stage of the rescue (``rescue_tol_stall``): the swollen cell above, with
     no restarts to follow its collapse, stalls out of balance; escalate() raises the cells'
@@ -212,6 +241,10 @@ def test_substep_strains_compose_to_the_step_exactly():
     assert np.max(np.abs(prod - np.eye(2) - dE)) <= 4e-16, prod - np.eye(2) - dE
 
 
+@pytest.mark.float64_only(
+    "sub-stepping changes this cell's stress by 6e-6 of it, which float32 does not resolve "
+    "between two solves: committing folds du into positions that move by eps L (2e-6 of "
+    "the stress between the two paths, measured) and each solve stops at the float32 floor")
 def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     """A cell set to 2 sub-steps (batch.cell_path, as solve_step keeps it after a whole-
     step failure) gives the stress of two committed solves along the sub-step strains (to
@@ -267,6 +300,7 @@ def test_a_substepped_cell_is_k_committed_steps_and_reverts_bitwise(ti_runtime):
     assert np.allclose(b.H0_np[0], ref.H0_np[0], rtol=0, atol=1e-15 * pk.cell.max())
 
 
+@OLD_MASS
 def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
     """The bending example's cell (bend200: bonded stress free, strengths 0.1 MPa x
     U[0.5, 1.5]) under one 1e-3 step of mixed tension: the bonds break in a cascade that
@@ -300,6 +334,7 @@ def test_a_cell_that_fails_its_whole_step_gets_through_in_substeps(ti_runtime):
     assert 0 < stepped < restarted, (stepped, restarted)
 
 
+@OLD_MASS
 def test_a_collapsing_cell_gets_through_at_the_substep_floor(ti_runtime, monkeypatch):
     """gp 170 of the full biaxial run (8 x 16 Q4, 0.2 MPa, the shipped 200-disk cell) in
     step 12 (1.1 to 1.2 % axial strain), as it stood at the start of the macro trial in
@@ -367,6 +402,7 @@ def _bend200_batch(copies, settings):
     return b
 
 
+@OLD_MASS
 def test_substeps_in_a_compact_batch_give_the_same_bits(ti_runtime):
     """Five bonded bend200 cells; cell 2 takes the bond-cascade step of the test above
     (fails whole, gets through in sub-steps, with restarts allowed at the finest level), the
@@ -446,7 +482,9 @@ def test_growing_the_neighbour_slots_keeps_every_cells_trial_state(ti_runtime):
     assert np.array_equal(b.stress()[1], stress[1])
     assert np.array_equal(b.res.to_numpy()[n:], res[n:])
     # cell 0's new list may hold its pairs in another order: the same sums to roundoff
-    assert np.allclose(b.stress()[0], stress[0], rtol=0, atol=1e-13)
+    # (float32: a few eps of the stress)
+    roundoff = eps_tol(1e-13, 16, np.abs(stress).max())
+    assert np.allclose(b.stress()[0], stress[0], rtol=0, atol=roundoff)
     for x in (b, ref):
         x.commit()
     cnt = ref.e_cnt.to_numpy()[n:]
@@ -457,7 +495,7 @@ def test_growing_the_neighbour_slots_keeps_every_cells_trial_state(ti_runtime):
     assert np.array_equal(b.positions()[n:], ref.positions()[n:])
     broken = b.contact_counts()[:, 2]
     assert np.array_equal(broken, ref.contact_counts()[:, 2])
-    assert np.allclose(b.stress(), ref.stress(), rtol=0, atol=1e-13)
+    assert np.allclose(b.stress(), ref.stress(), rtol=0, atol=roundoff)
 
 
 def test_compact_write_back_grows_the_neighbour_slots(ti_runtime):
@@ -518,6 +556,10 @@ def test_steps_100x_the_usual_end_converged_or_flagged(ti_runtime):
     assert b.contact_counts()[0, 2] > 0, "bonds must break at 1 % strain"
 
 
+@pytest.mark.float64_only(
+    "float32 accumulates its per-step equilibrium floor in the incremental tangential "
+    "springs: 1000 steps of 1e-6 move the end stress by 4e-3 of it from 100 steps "
+    "(measured), against the first-order step effect of 1e-6 to 1e-4 and the 1e-8 checked")
 def test_ten_thousand_small_steps_do_not_drift(ti_runtime):
     """A bonded hexagonal cell (elastic, no slip) driven to E = 1e-3 MIXED in 10, 100,
     1000 and 10,000 equal steps. The incremental tangential springs make the end stress
@@ -583,6 +625,10 @@ def test_float32_on_a_long_path_tracks_float64(tmp_path):
     assert err[-10:].max() < 2 * err[:31].max() + 1e-4, f"float32 error drifts: {err}"
 
 
+@pytest.mark.float64_only(
+    "the scenario needs cell B to fail at the sub-step floor: in float32 its 10 Newton "
+    "iterations reach its tolerance (the float32 equilibrium floor, about 1e-4 of the mean "
+    "force, not tol_eq 1e-10), so no cell fails and nothing is abandoned")
 def test_a_trial_past_its_allowance_of_failed_cells_abandons_the_rest(ti_runtime):
     """solve(..., give_up=n): once more than n cells have failed for good, the cells still
     sub-stepping are abandoned (not converged, ERR_ABANDONED, their kept path untouched),

@@ -51,8 +51,10 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
         return steps
     cap = np.broadcast_to(np.asarray(max_steps, dtype=np.int64), (C,))
     v, z = b.fire_v, b.work["z"]
-    dt = np.full(C, DT0)
-    alpha = np.full(C, ALPHA0)
+    # the FIRE scalars in the batch's precision, as fire_steps keeps them: the same bits
+    f = b.npf
+    dt = np.full(C, DT0, dtype=f)
+    alpha = np.full(C, ALPHA0, dtype=f)
     npos = np.zeros(C, dtype=np.int64)
     b.set_active(act)
     kk.lincomb(b.d_cell, b.active, contacts.cell_scalar(b, 0.0), v, contacts.cell_scalar(b, 0.0, "b"), v, v,
@@ -71,22 +73,22 @@ def relax(batch, cells, target, max_steps) -> np.ndarray:
                 break
         b.set_active(act)
         kr.fire_power(b.d0, b.nd, b.active, b.Minv, b.res, v, z, b.fire_sums, b.serial)
-        P, vv, zz = b.host(b.fire_sums).astype(np.float64).T
-        vv, zz = np.sqrt(np.maximum(vv, 0.0)), np.sqrt(np.maximum(zz, 0.0))
+        P, vv, zz = b.host(b.fire_sums).astype(f).T
+        vv, zz = np.sqrt(np.maximum(vv, f(0.0))), np.sqrt(np.maximum(zz, f(0.0)))
         up = act & (P > 0)
         down = act & ~up
-        mix = np.where(zz > 0, alpha * vv / np.where(zz > 0, zz, 1.0), 0.0)
+        mix = np.where(zz > 0, alpha * vv / np.where(zz > 0, zz, f(1.0)), f(0.0))
         npos[up] += 1
         grow = up & (npos > N_MIN)
-        dt[grow] = np.minimum(dt[grow] * F_INC, DT_MAX)
+        dt[grow] = np.minimum(dt[grow] * f(F_INC), f(DT_MAX))
         alpha_now = alpha.copy()
-        alpha[grow] *= F_ALPHA
-        dt[down] *= F_DEC
-        alpha[down] = ALPHA0
+        alpha[grow] *= f(F_ALPHA)
+        dt[down] *= f(F_DEC)
+        alpha[down] = f(ALPHA0)
         npos[down] = 0
         # FIRE mixing (or v = 0 where P <= 0), then v += dt a and du += dt v
-        coef = np.column_stack([np.where(up, 1.0 - alpha_now, 0.0),
-                                np.where(up, mix, 0.0), dt])
+        coef = np.column_stack([np.where(up, f(1.0) - alpha_now, f(0.0)),
+                                np.where(up, mix, f(0.0)), dt])
         b.upload(b.fire_coef, coef)
         kr.fire_move(b.d_cell, b.active, b.fire_coef, z, b.r, st.max_step_fraction, v, b.du,
                      b.serial)
