@@ -36,11 +36,11 @@ def relative(a, b):
 
 
 # ------------------------------------------------------------------ closed form
-def test_bonded_hexagonal_fe2_equals_linear_fem(ti_runtime):
-    """Bonded hexagonal cells have the closed-form tangent lambda = sqrt3/4 (kn - kt),
-    mu = sqrt3/4 (kn + kt): a clamped 2x1 block under an end traction (non-uniform strain)
-    must match LinearElastic node by node, up to the cells' geometric nonlinearity, which
-    is O(strain): removing it by Richardson extrapolation leaves the solver tolerance."""
+@pytest.fixture(scope="module")
+def hexagonal_block(ti_runtime):
+    """A clamped 2x1 block of bonded hexagonal cells under an end traction of 1e-4 and
+    1e-3 MPa, and LinearElastic with their closed-form tangent: (u per unit traction by
+    traction, max strain by traction, the linear u per unit traction)."""
     from taichi_gem.coupling.fe2 import run_path
 
     kn, kt = 50.0, 35.0
@@ -60,16 +60,37 @@ def test_bonded_hexagonal_fe2_equals_linear_fem(ti_runtime):
                     SolverSettings(tol_eq=1e-11), bonds="initial")
         state, recs = run_path(mesh, mat, loading(t), [0.0, 1.0], rtol=1e-12, utol=1e-12)
         u[t], strain[t] = state.u / t, np.abs(state.strain).max()
+    return u, strain, fem
+
+
+def test_bonded_hexagonal_fe2_equals_linear_fem(hexagonal_block):
+    """Bonded hexagonal cells have the closed-form tangent lambda = sqrt3/4 (kn - kt),
+    mu = sqrt3/4 (kn + kt): a clamped 2x1 block under an end traction (non-uniform strain)
+    must match LinearElastic node by node, up to the cells' geometric nonlinearity, which
+    is O(strain): removing it by Richardson extrapolation leaves the solver tolerance."""
+    u, strain, fem = hexagonal_block
     err = {t: relative(u[t], fem) for t in u}
     assert err[1e-4] < tol(1e-6, 1e-4), (
         f"FE2 vs linear FEM at traction 1e-4 MPa (max strain {strain[1e-4]:.2e}): "
         f"rel. difference {err[1e-4]:.3e}")
-    assert err[1e-3] / err[1e-4] == pytest.approx(10.0, rel=0.05), (
-        f"difference should be the O(strain) geometric term: {err[1e-3]:.3e} at 1e-3 MPa vs "
-        f"{err[1e-4]:.3e} at 1e-4 MPa")
     linear = (1e-3 * u[1e-4] - 1e-4 * u[1e-3]) / (1e-3 - 1e-4)  # Richardson, t -> 0
     rich = relative(linear, fem)
     assert rich < tol(1e-9, 1e-4), f"extrapolated FE2 vs FEM: rel. difference {rich:.3e}"
+
+
+@pytest.mark.float64_only(
+    "the geometric term (1.9e-7 of u at 1e-4 MPa) is a correction below the macro "
+    "Newton's float32 displacement floor (100 eps L, fe2.displacement_floor), so float32 "
+    "stops at the first, linear solve: u / t is the same at every traction (2.6e-8 off "
+    "the linear FEM at 1e-4 to 1e-1 MPa, measured)")
+def test_the_bonded_hexagonal_fe2_departs_by_the_o_strain_geometric_term(hexagonal_block):
+    """The difference FE2 - linear FEM of the block above is the cells' geometric
+    nonlinearity: ten times the traction, ten times the difference."""
+    u, strain, fem = hexagonal_block
+    err = {t: relative(u[t], fem) for t in u}
+    assert err[1e-3] / err[1e-4] == pytest.approx(10.0, rel=0.05), (
+        f"difference should be the O(strain) geometric term: {err[1e-3]:.3e} at 1e-3 MPa vs "
+        f"{err[1e-4]:.3e} at 1e-4 MPa")
 
 
 # ------------------------------------------------------------------ single-cell oracle
@@ -137,6 +158,11 @@ class FrozenTangent:
         self.m.revert()
 
 
+@pytest.mark.float64_only(
+    "the rate shows only on residuals above the cells' noise floor: in float32 that floor "
+    "(100 eps kn L, fe2.force_floor, 4e-4 of the reference force here) is above the square "
+    "of the first residual (6.7e-4 -> 4.5e-7), so no iterate shows it, and the "
+    "initial-stiffness comparison, which has no cells' floor, cannot reach rtol 1e-10")
 def test_newton_with_the_consistent_tangent_converges_quadratically(ti_runtime):
     """Step 1 (1.5 % compression and shear, every contact sticks): quadratic, e_k+1 < 0.1 e_k^2.
     Step 2 (contacts slide): still 3 iterations, while the same step with the initial
@@ -193,8 +219,11 @@ def test_bisection_recovers_an_oversized_step_and_has_a_floor(ti_runtime):
     loading = biaxial(mat, 0.1)
     state, _, _ = equilibrate_initial(mesh, mat, loading)
     committed, cell_stress = mat.committed_stress.copy(), mat.batch.stress_voigt()
-    with pytest.raises(CoupledError) as err:  # Newton limited to 1 iteration, no bisection
-        advance(mesh, mat, loading, state, 0.0, 1e-2, max_bisections=0, max_iter=1, step=1)
+    # Newton limited to 1 iteration, no bisection; float32: the macro floor 100 eps kn L
+    # (1.2e-3 N here) admits the one iteration of steps up to 0.1
+    with pytest.raises(CoupledError) as err:
+        advance(mesh, mat, loading, state, 0.0, tol(1e-2, 0.3), max_bisections=0, max_iter=1,
+                step=1)
     msg = str(err.value)
     assert "load step 1" in msg and "floor" in msg and "\n" not in msg, msg
     assert np.array_equal(mat.committed_stress, committed), "a failed step must be reverted"

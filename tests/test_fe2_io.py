@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from conftest import force_tol
 from taichi_gem.cli.main import main
 from taichi_gem.io.scene import load_scene, parse_scene
 
@@ -226,9 +227,12 @@ def test_run_writes_series_csvs_checkpoint_and_resumes(ti_runtime, tmp_path, cap
     head, rows = read_csv(full / "load_displacement.csv")
     assert head[:2] == ["step", "load_factor"] and rows.shape[0] == 5
     assert np.allclose(rows[:, 1], [0.0, 0.5, 1.0, 0.5, 0.0])
-    # the supports carry the applied traction (1 mm wide top): R = -t * width
+    # the supports carry the applied traction (1 mm wide top): R = -t * width; float32:
+    # to the rounding of one contact force (kn 50 N/mm, r 0.5 mm), 6 % of a load this small
     Rx, Ry = rows[2, head.index("bottom_Rx_N")], rows[2, head.index("bottom_Ry_N")]
-    assert Rx == pytest.approx(-0.001, rel=1e-8) and Ry == pytest.approx(0.002, rel=1e-8), (Rx, Ry)
+    near = force_tol(1e-12, 50.0, 0.5)
+    assert Rx == pytest.approx(-0.001, rel=1e-8, abs=near) and \
+        Ry == pytest.approx(0.002, rel=1e-8, abs=near), (Rx, Ry)
     uy = rows[:, head.index("top_uy_mm")]
     assert uy[2] < 0 and abs(uy[4]) < 1e-3 * abs(uy[2]), f"top uy along the path {uy}"
     chead, conv = read_csv(full / "convergence.csv")

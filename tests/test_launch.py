@@ -9,6 +9,7 @@ import taichi as ti
 
 from taichi_gem.runtime import backend
 import launch_kernels as lk
+from conftest import tol
 from taichi_gem.cell import solver as cell_solver
 from taichi_gem.cell.tangent import consistent_tangent
 
@@ -133,13 +134,16 @@ def test_a_sub_stepped_batch_gives_the_same_bits(ti_runtime, monkeypatch):
 
     cells = [jammed_hex(6, 6, seed=3), jammed_hex(8, 6, seed=8), jammed_hex(6, 6, seed=6)]
     settings = SolverSettings(max_substeps=2, compact_fraction=0.9, max_newton=25)
+    # float32 (other floors, other paths): 1.2e-2 gives the same mix, a cell sub-stepped
+    # and one failing (measured; 1e-2 and 1.4e-2 do not)
+    step = tol(2e-2, 1.2e-2)
     out = {}
     for fast in (True, False):
         monkeypatch.setattr(backend, "FAST_LAUNCH", fast)
         b = CellBatch(cells, ContactParams(kn=50.0, kt=35.0, phi_deg=25.0), settings)
         assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
         b.commit()
-        rep = cell_solver.solve_step(b, 2e-2 * np.array([[1.0, 0.8], [0.8, -2.0]]))
+        rep = cell_solver.solve_step(b, step * np.array([[1.0, 0.8], [0.8, -2.0]]))
         got = [b.stress_voigt(), rep.iterations, rep.converged, rep.substeps, consistent_tangent(b)]
         b.revert()
         du = b.du.to_numpy()

@@ -97,6 +97,11 @@ def test_a_flip_within_a_trial_step_is_caught_by_the_solver(ti_runtime):
         b.revert()
 
 
+@pytest.mark.float64_only(
+    "its bounds are float64's: at rest float32 forces are exactly 0 (not at the rounding "
+    "level), the 1e-6 step's forces (5e-5 N) lie below float32's contact rounding (tolerance "
+    "about 1) and the shipped cell is held to 4.7e-4, not 1e-8; the float32 bounds are "
+    "test_float32_rows_are_held_to_the_float32_floor's")
 def test_every_row_is_within_its_tolerance(ti_runtime, tmp_path):
     """The bonded hexagon at rest has contact forces at the rounding level (residual 6.9 of
     that mean force): its tolerance says so; loaded rows are held to tol_eq + rounding."""
