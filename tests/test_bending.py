@@ -7,6 +7,13 @@ import pytest
 
 from test_figures import assert_pictures
 
+pytestmark = pytest.mark.float64_only(
+    "the example's unloading to zero load: the macro Newton's float32 force floor (100 eps "
+    "kn L = 0.095 N for the 80 mm beam at kn = 100 N/mm, fe2.force_floor) is above the "
+    "beam's peak reaction (0.028 N), so near zero load the reaction is float32 noise (about "
+    "5e-4 N) and never meets the zero-load tolerance 1e-3 of the peak (measured: 6.7e-3 "
+    "after 18 unloading steps)")
+
 
 @pytest.fixture(scope="module")
 def bending(ti_runtime, tmp_path_factory):

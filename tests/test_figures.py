@@ -180,6 +180,11 @@ def test_run_writes_every_promised_figure(ti_runtime, tmp_path, capsys):
         make_figures(tmp_path)
 
 
+@pytest.mark.float64_only(
+    "the example does not run in float32: it generates its 64-disk cell at the generator's "
+    "default tolerance 1e-4, which float32 does not resolve in that cell (2.4e-4: refused), "
+    "and given 1e-3 the isotropic compression to 0.4 MPa misses its target (S11, S22 = "
+    "-0.418, -0.380 MPa after 200 steps, measured)")
 def test_biaxial_example_end_to_end(ti_runtime, tmp_path):
     """The reduced biaxial example as the README runs it (1 x 2 elements, 64-disk cells,
     12 load steps to 2.4 %), at two of its three pressures to stay in CI time (0.3 and

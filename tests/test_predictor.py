@@ -6,14 +6,12 @@ cell that cycles between contact states."""
 import numpy as np
 import pytest
 
-from conftest import PRECISION, tol
+from conftest import F64, force_tol, tol
 from taichi_gem.cell.params import ContactParams
 from taichi_gem.cell import contacts
 from taichi_gem.cell import solver as cell_solver
 from taichi_gem.cell.tangent import consistent_tangent
 
-F64 = pytest.mark.skipif(PRECISION != "float64", reason="iteration counts and start "
-                         "residuals are float64 properties (float32's floor is 100 eps kn L)")
 STEP = np.array([[1.5e-4, 0.0], [0.0, -5e-4]])  # a biaxial-like compression step
 PARAMS = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
 
@@ -37,7 +35,6 @@ def loaded(steps=2, tangent=True):
     return b
 
 
-@F64
 def test_the_predicted_start_saves_newton_iterations_and_reaches_the_same_state(
         ti_runtime, monkeypatch):
     from taichi_gem.cell import solver
@@ -55,11 +52,13 @@ def test_the_predicted_start_saves_newton_iterations_and_reaches_the_same_state(
     assert rep.all_converged
     without, s_plain = int(rep.iterations[0]), b.stress_voigt()
     assert with_pred <= 0.6 * without, (with_pred, without)
-    # two equilibria of the same step map to tol_eq: the same stress to ~1e-7
-    assert np.abs(s_pred - s_plain).max() <= 1e-6 * np.abs(s_plain).max(), (s_pred, s_plain)
+    # two equilibria of the same step map to tol_eq: the same stress to ~1e-7 (float32: to
+    # its equilibrium floor)
+    con = b.contacts(0)
+    same = force_tol(1e-6, PARAMS.kn, b.r_np.max(), np.hypot(con["N"], con["T"]).mean())
+    assert np.abs(s_pred - s_plain).max() <= same * np.abs(s_plain).max(), (s_pred, s_plain)
 
 
-@F64
 def test_the_predicted_start_residual_is_a_small_part_of_the_affine_one(ti_runtime,
                                                                          monkeypatch):
     """From an equilibrium with its tangent, the start du = X dE leaves a residual of a few
@@ -71,15 +70,17 @@ def test_the_predicted_start_residual_is_a_small_part_of_the_affine_one(ti_runti
     b = loaded()
     state = b.state_dict()
     start = {}
+    # float32: at 1e-6 both starts are at its equilibrium floor (ratios 6e-4 and 7e-4)
+    sizes = (1e-4, 1e-6) if F64 else (1e-4,)
     for pred in (True, False):
         if not pred:
             monkeypatch.setattr(solver, "predictor_of", lambda *a: None)
-        for h in (1e-4, 1e-6):
+        for h in sizes:
             b.load_state(state)
             cell_solver.solve_step(b, h / 5e-4 * STEP)
             start[pred, h] = b.last_history[0][0][0]  # residual ratio at the start
             b.revert()
-    for h in (1e-4, 1e-6):
+    for h in sizes:
         assert start[True, h] <= 0.05 * start[False, h], start
 
 
@@ -111,7 +112,9 @@ def test_a_checkpoint_carries_the_predictor(ti_runtime):
     assert np.array_equal(consistent_tangent(a), consistent_tangent(b))
 
 
-@F64
+@pytest.mark.float64_only(
+    "the cycling is a float64 path: in float32 the fourth step converges in 37 Newton "
+    "iterations without a relaxation (measured): no cycle to end early")
 def test_a_cycling_cell_is_relaxed_at_its_second_escape(ti_runtime, monkeypatch):
     """The shipped 200-disk cell's fourth compression step cycles between contact states
     (rejected steps, escapes); relaxed after its second escape it converges in half the

@@ -16,6 +16,12 @@ from taichi_gem.cell import solver as cell_solver
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# the tests of the study itself
+STUDY = pytest.mark.float64_only(
+    "the study cuts its sub-cells from the 1600-disk reference at the generator's default "
+    "tolerance 1e-4, below what float32 resolves in them (2.4e-4 in the 8 mm sub-cells: "
+    "refused)")
+
 
 def _load_example():
     spec = importlib.util.spec_from_file_location(
@@ -34,6 +40,7 @@ def study(ti_runtime, tmp_path_factory):
     return mod, res, files
 
 
+@STUDY
 def test_layout(study):
     _, res, files = study
     assert res["models"][0] == "A100"
@@ -44,6 +51,7 @@ def test_layout(study):
         assert Path(f).exists() and Path(f).stat().st_size > 0
 
 
+@STUDY
 def test_fabric_of_reference_is_isotropic(study):
     _, res, _ = study
     assert 0.0 <= res["fabric_anisotropy"][0] < 0.03
@@ -52,6 +60,7 @@ def test_fabric_of_reference_is_isotropic(study):
                                atol=1e-12)
 
 
+@STUDY
 def test_stresses_compressive_and_growing(study):
     _, res, _ = study
     SV = np.array(res["stress_V"])  # (T, M, 2, 2)
@@ -69,6 +78,7 @@ def test_stresses_compressive_and_growing(study):
     assert np.all(np.diff(norms, axis=0) > 0)
 
 
+@STUDY
 def test_indicators(study):
     _, res, _ = study
     Sdim = np.array(res["Sigma_dim"])
