@@ -15,6 +15,7 @@ from taichi_gem.cell import contacts
 from taichi_gem.cell import solver as cell_solver
 from taichi_gem.cell.tangent import TANGENT_RTOL_EPS, consistent_tangent
 
+pytestmark = pytest.mark.float32_core  # run again in float32 (tests/test_float32_mode.py)
 U11 = np.array([[1.0, 0.0], [0.0, 0.0]])
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
 U12 = np.array([[0.0, 0.5], [0.5, 0.0]])  # engineering unit shear

@@ -11,6 +11,7 @@ from taichi_gem.cell.contact_law import (BONDED, BREAK_SHEAR, BREAK_TENSION, NO_
                                     STICK, contact_law, contact_law_np)
 
 KN, KT = 50.0, 35.0
+pytestmark = pytest.mark.float32_core  # run again in float32 (tests/test_float32_mode.py)
 MU = math.tan(math.radians(25.0))
 
 # delta, dref, dut, T0, bonded, cnf, ctf, kn, kt, mu, expected status, expected break

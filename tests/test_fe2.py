@@ -21,6 +21,7 @@ from taichi_gem.macro import (
 from taichi_gem.packing.disks import hexagonal_packing
 from taichi_gem.cell.params import ContactParams, SolverSettings
 
+pytestmark = pytest.mark.float32_core  # run again in float32 (tests/test_float32_mode.py)
 FRICTION = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
 
 

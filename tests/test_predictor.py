@@ -12,6 +12,7 @@ from taichi_gem.cell import contacts
 from taichi_gem.cell import solver as cell_solver
 from taichi_gem.cell.tangent import consistent_tangent
 
+pytestmark = pytest.mark.float32_core  # run again in float32 (tests/test_float32_mode.py)
 STEP = np.array([[1.5e-4, 0.0], [0.0, -5e-4]])  # a biaxial-like compression step
 PARAMS = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
 

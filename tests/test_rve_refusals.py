@@ -21,6 +21,7 @@ from taichi_gem.cli.main import main
 from taichi_gem.packing.disks import hexagonal_packing, read_packing, write_packing
 from taichi_gem.packing.generate import default_packing_path
 
+pytestmark = pytest.mark.float32_core  # run again in float32 (tests/test_float32_mode.py)
 SHIPPED = str(default_packing_path())
 RES, TOL = COLUMNS.index("residual"), COLUMNS.index("tolerance")
 

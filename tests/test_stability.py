@@ -20,6 +20,7 @@ from taichi_gem.cell.params import ContactParams, SolverSettings
 from taichi_gem.cell import contacts
 from taichi_gem.cell import solver as cell_solver
 
+pytestmark = pytest.mark.float32_core  # run again in float32 (tests/test_float32_mode.py)
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
 U12 = np.array([[0.0, 0.5], [0.5, 0.0]])
 MIXED = np.array([[1.0, 0.5], [0.5, -0.5]])  # extension, compression and shear at once
