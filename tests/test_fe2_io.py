@@ -439,9 +439,10 @@ def test_solver_keys_reach_the_cells(ti_runtime, tmp_path):
     mat = build_problem(load_scene(scene_file(tmp_path, text, "sub.toml"))).material
     assert mat.batch.settings.max_substeps == 4 and mat.rescue_substeps == 16
     assert mat.batch.settings.max_restarts == 5
-    assert mat.escalate() and mat.batch.settings.max_substeps == 16
+    assert mat.escalate() and mat.retry_policy.max_substeps == 16
+    assert mat.batch.settings.max_substeps == 4, "the rescue is the trials' policy"
     mat.relax()
-    assert mat.batch.settings.max_substeps == 4
+    assert mat.retry_policy.max_substeps == 4
 
 
 @pytest.mark.parametrize("module, func, kw, line, value", [

@@ -125,9 +125,10 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     ``on_floor`` of macro.solve_path): the swollen cell above fails as a Gauss point
     (MaterialFailure, restarts off); escalate() grants it the rescue restarts (sub-steps
     off here: a zero step has nothing to cut) and the same trial converges; a second
-    escalate() has nothing more to give (False); relax() gives the batch its own settings
-    back; the rescue is counted. The default ladder is sub-steps, then restarts too."""
+    escalate() has nothing more to give (False); relax() gives the trials the settings'
+    retries back; the batch's settings are never changed; the rescue is counted. The default ladder is sub-steps, then restarts too."""
     from taichi_gem.macro import MaterialFailure
+    from taichi_gem.cell.solver import RetryPolicy
     from taichi_gem.coupling.fe2 import CellMaterial
 
     pk = _rve200()
@@ -138,13 +139,14 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     with pytest.raises(MaterialFailure, match="did not reach equilibrium"):
         mat.trial(np.zeros((1, 3)))
     mat.revert()
-    assert mat.escalate() and mat.batch.settings.max_restarts == 10
+    assert mat.escalate() and mat.retry_policy.max_restarts == 10
+    assert mat.batch.settings is own, "the rescue is a policy of the trials, not a setting"
     assert not mat.escalate(), "a second escalation must report nothing more to try"
     stress, tangent = mat.trial(np.zeros((1, 3)))
     assert mat.last_report.restarts[0] >= 1 and np.all(np.isfinite(tangent))
     assert -0.2 < stress[0, 0] < -0.01, f"collapsed stress {stress[0]} MPa"
     mat.relax()
-    assert mat.batch.settings is own and mat.stats.rescues == 1
+    assert mat.retry_policy.max_restarts == 0 and mat.stats.rescues == 1
     off = CellMaterial(_batch([swollen], settings=own), prepare=False, rescue_restarts=0,
                        rescue_substeps=1)
     assert not off.escalate(), "rescue_restarts = 0 and rescue_substeps = 1: no rescue"
@@ -152,16 +154,17 @@ def test_fe2_rescue_switches_restarts_on_for_a_collapsing_cell(ti_runtime):
     two = CellMaterial(mat.batch, prepare=False)
     got = []
     while two.escalate():
-        got.append((two.batch.settings.max_substeps, two.batch.settings.max_restarts))
+        got.append((two.retry_policy.max_substeps, two.retry_policy.max_restarts))
     assert got == [(8, 0), (8, 10)], got
     two.relax()
-    assert two.batch.settings is own and two.stats.rescues == 2
+    assert two.retry_policy == RetryPolicy.of(own) and two.stats.rescues == 2
     # a load step resumed mid-way in the rescue it had reached (cmd_run, checkpoint_minutes)
     two.escalate_to(1)
-    assert two.rescue_stage == 1 and two.batch.settings.max_restarts == 10
-    assert two.batch.settings.max_substeps == 8
+    assert two.rescue_stage == 1 and two.retry_policy.max_restarts == 10
+    assert two.retry_policy.max_substeps == 8
     two.relax()
-    assert two.rescue_stage == -1 and two.batch.settings is own
+    assert two.rescue_stage == -1 and two.retry_policy == RetryPolicy.of(own)
+    assert two.batch.settings is own
 
 
 @OLD_MASS
@@ -187,8 +190,8 @@ def test_fe2_rescue_lets_a_cell_without_equilibrium_flow_with_its_error_stated(t
     stalled = float(mat.last_report.residual[0])
     assert own.tol_stall < stalled <= 0.5, f"the stalled residual {stalled:.3g}"
     mat.revert()
-    assert mat.escalate() and mat.rescue_stage == 2 and mat.batch.settings.tol_stall == 0.5
-    assert mat.batch.settings.max_restarts == 0 and mat.batch.settings.max_substeps == 1
+    assert mat.escalate() and mat.rescue_stage == 2 and mat.retry_policy.tol_stall == 0.5
+    assert mat.retry_policy.max_restarts == 0 and mat.retry_policy.max_substeps == 1
     assert not mat.escalate()
     stress, tangent = mat.trial(np.zeros((1, 3)))
     rep = mat.last_report
@@ -211,7 +214,7 @@ def test_fe2_rescue_lets_a_cell_without_equilibrium_flow_with_its_error_stated(t
     ladder = CellMaterial(mat.batch, prepare=False, rescue_tol_stall=0.02)
     got = []
     while ladder.escalate():
-        s = ladder.batch.settings
+        s = ladder.retry_policy
         got.append((s.max_substeps, s.max_restarts, s.tol_stall))
     assert got == [(8, 0, 1e-3), (8, 10, 1e-3), (8, 10, 0.02)], got
     ladder.relax()
@@ -357,10 +360,10 @@ def test_a_collapsing_cell_gets_through_at_the_substep_floor(ti_runtime, monkeyp
     calls = []
     real = solver.equilibrate
 
-    def spy(batch, mask=None, max_relax=None, relax_steps=None):
+    def spy(batch, mask=None, max_relax=None, relax_steps=None, **kw):
         size = np.abs(batch.dE_np[0]).max() / np.abs(E).max()  # sub-step / step
         calls.append((size, max_relax, relax_steps))
-        return real(batch, mask, max_relax, relax_steps)
+        return real(batch, mask, max_relax, relax_steps, **kw)
 
     monkeypatch.setattr(solver, "equilibrate", spy)
     out = {}

@@ -78,7 +78,34 @@ class StepReport:
 # --------------------------------------------------------------------------- solve
 
 
-def rounding_allowance(batch) -> np.ndarray:
+@dataclass(frozen=True)
+class RetryPolicy:
+    """The cell level's retries of one solve: what a cell that fails its step may still
+    do. Passed to :func:`solve_step` (the coupling's rescue raises them for one trial:
+    :meth:`taichi_gem.coupling.fe2.CellMaterial.escalate`); default, the batch settings'.
+
+    Attributes
+    ----------
+    max_substeps : int
+        Sub-steps of its own, down to ``1 / max_substeps`` of the step (1: none).
+    max_restarts : int
+        Equilibrium restarts of a stalled cell (0: none).
+    tol_stall : float
+        A stalled cell is accepted (``ERR_LOOSE``) within this fraction of its mean
+        contact force.
+    """
+
+    max_substeps: int
+    max_restarts: int
+    tol_stall: float
+
+    @classmethod
+    def of(cls, settings) -> "RetryPolicy":
+        """The retries of a :class:`~taichi_gem.cell.params.SolverSettings`."""
+        return cls(settings.max_substeps, settings.max_restarts, settings.tol_stall)
+
+
+def rounding_allowance(batch, tol_stall: float | None = None) -> np.ndarray:
     """(C,) the force (N) the equilibrium test adds to tol_eq x the mean contact force.
 
     ``batch.force_noise`` = 100 eps kn L, the rounding of forces from positions that are
@@ -93,7 +120,8 @@ def rounding_allowance(batch) -> np.ndarray:
     b = batch
     contact = CONTACT_ROUNDING * float(np.finfo(b.npf).eps) * b.kn_np * 2.0 * b.rmax_np
     loaded = b.fscale_np > LOADED * b.kn_np * b.rmean_np
-    coarse = loaded & (b.force_noise > b.settings.tol_stall * b.fscale_np)
+    tol_stall = b.settings.tol_stall if tol_stall is None else tol_stall
+    coarse = loaded & (b.force_noise > tol_stall * b.fscale_np)
     return np.where(coarse, contact, b.force_noise)
 
 
@@ -115,17 +143,19 @@ def _damp(cells, sigma) -> None:
 
 
 def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
-                predictor=None) -> StepReport:
+                predictor=None, retry: RetryPolicy | None = None) -> StepReport:
     """Iterate the masked cells to equilibrium (40) at their current trial step strain.
 
     Starts from the current trial fluctuations du (zero after commit/revert; the last
     trial's du is a warm start when the step is re-solved). ``max_relax`` and
     ``relax_steps`` (ints or (C,) ints; default the settings') bound each cell's
-    pseudo-dynamic relaxations and their pseudo-time steps. Never raises on
-    non-convergence: the report says which cells failed and why.
+    pseudo-dynamic relaxations and their pseudo-time steps; ``retry`` (default the
+    settings') its ``tol_stall``. Never raises on non-convergence: the report says which
+    cells failed and why.
     """
     b = batch
     st = b.settings
+    tol_stall = (RetryPolicy.of(st) if retry is None else retry).tol_stall
     mask = b.mask(mask).astype(bool)
     C = b.C
     conv = np.zeros(C, dtype=bool)
@@ -156,7 +186,8 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
         predicted = _apply_predictor(b, act, predictor, ratio, bad)
     for it in range(st.max_newton + 1):
         # a non-finite residual is never done (its largest disk residual reads 0)
-        done = act & ~bad & (b.resmax_np <= st.tol_eq * b.fscale_np + rounding_allowance(b))
+        done = act & ~bad & (b.resmax_np <= st.tol_eq * b.fscale_np
+                             + rounding_allowance(b, tol_stall))
         resid[act] = ratio[act]
         history.append(np.where(act, ratio, np.nan))
         b.last_history.append((ratio.copy(), sigma.copy(), act.copy()))
@@ -188,7 +219,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
                 stalled &= ~again
             if stalled.any():
                 # a stalled cell already in equilibrium to tol_stall is accepted, flagged
-                loose = stalled & (ratio <= st.tol_stall)
+                loose = stalled & (ratio <= tol_stall)
                 conv |= loose
                 b.err_np[loose] |= kn_.ERR_LOOSE
                 b.err_np[stalled & ~loose] |= kn_.ERR_STALLED
@@ -253,7 +284,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
             update_contacts(b, stale)
             r4, b4 = residual_ratios(b, stale)
             ratio[stale], bad[stale] = r4[stale], b4[stale]
-    last = act & ~conv & (ratio <= st.tol_stall)  # out of iterations, but within tol_stall
+    last = act & ~conv & (ratio <= tol_stall)  # out of iterations, but within tol_stall
     conv |= last
     b.err_np[last] |= kn_.ERR_LOOSE
     failed = mask & ~conv
@@ -333,11 +364,13 @@ def predictor_of(b, dE, m):
     return cells, np.einsum("nka,na->nk", b.sens_np, per_disk)
 
 
-def solve_step(batch, dE, mask=None, give_up: int | None = None) -> StepReport:
+def solve_step(batch, dE, mask=None, give_up: int | None = None,
+               retry: RetryPolicy | None = None) -> StepReport:
     """Set the step strain dE ((C,2,2) or (2,2), tensor components) and equilibrate.
 
-    A cell that stalls (Newton and the relaxation fallback both stuck, ERR_STALLED) is
-    restarted up to ``settings.max_restarts`` times: its stalled trial becomes its
+    The retries below are those of ``retry`` (default the batch settings'; the coupling's
+    rescue passes raised ones). A cell that stalls (Newton and the relaxation fallback both
+    stuck, ERR_STALLED) is restarted up to ``retry.max_restarts`` times: its stalled trial becomes its
     reference for the rest of the step (``CellBatch.restart_from_trial``: tangential
     springs and bonds measured from the current arrangement, as an explicit DEM step would)
     and it is equilibrated again at zero further strain. A collapse that no single Newton
@@ -346,7 +379,7 @@ def solve_step(batch, dE, mask=None, give_up: int | None = None) -> StepReport:
 
     A cell that fails is then solved again from its committed state along its step strain
     in sub-steps of its own, the others untouched (:func:`_substep_cells`: halves first, a
-    failed sub-step halved down to ``1 / settings.max_substeps`` of the step): the local
+    failed sub-step halved down to ``1 / retry.max_substeps`` of the step): the local
     path through a collapse or a bond cascade is followed in smaller strain increments,
     with one return mapping of the contact law per sub-step. The path it took is kept
     (``batch.cell_path``) for every re-solve until the next commit or revert.
@@ -363,21 +396,22 @@ def solve_step(batch, dE, mask=None, give_up: int | None = None) -> StepReport:
     solved exactly as without it.
     """
     b = batch
+    retry = RetryPolicy.of(b.settings) if retry is None else retry
     m = b.mask(mask).astype(bool)
     dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (b.C, 2, 2))
     still = np.all(dE == 0, axis=(1, 2))  # nothing to cut: restarts at once
     kept = np.isin(np.arange(b.C), list(b.cell_path)) & m & ~still
     whole = m & ~kept
     rep = _empty_report(b.C)
-    cut = b.settings.max_substeps > 1
+    cut = retry.max_substeps > 1
     if whole.any():
-        _merge(rep, _solve_whole(b, dE, whole, still | (not cut)), whole)
+        _merge(rep, _solve_whole(b, dE, whole, still | (not cut), retry), whole)
     todo = (kept | (whole & ~rep.converged & cut)) & ~still
     todo &= (rep.error & kn_.ERR_NONFINITE) == 0
     if todo.any():
         if give_up is not None:  # the failures already final count against the allowance
             give_up = int(give_up) - int(np.count_nonzero(m & ~rep.converged & ~todo))
-        part = _substep_cells(b, dE, todo, give_up)
+        part = _substep_cells(b, dE, todo, give_up, retry)
         _merge(rep, part, todo)
         rep.substeps[todo] = part.substeps[todo]
     return rep
@@ -437,7 +471,7 @@ def _begin(batch, dE, m) -> None:
         batch.err.from_numpy(err)
 
 
-def _solve_whole(batch, dE, m, restarts) -> StepReport:
+def _solve_whole(batch, dE, m, restarts, retry: RetryPolicy) -> StepReport:
     """The masked cells from their committed state under their whole step strain
     (``restarts``: (C,) bool, the cells allowed to restart)."""
     restored = np.isin(np.arange(batch.C), list(batch._pre_restart))
@@ -445,28 +479,29 @@ def _solve_whole(batch, dE, m, restarts) -> StepReport:
     batch._restore_cells(m)  # a re-solve starts from the committed state, not a restart
     pred = predictor_of(batch, np.broadcast_to(dE, (batch.C, 2, 2)), m)
     _begin(batch, dE, m)
-    return _restart_stalled(batch, m, equilibrate(batch, m, predictor=pred), restarts)
+    return _restart_stalled(batch, m, equilibrate(batch, m, predictor=pred, retry=retry),
+                            restarts, retry)
 
 
-def _restart_stalled(batch, m, rep: StepReport, restarts=True) -> StepReport:
-    """Up to ``settings.max_restarts`` equilibrium restarts of the stalled cells (of those
+def _restart_stalled(batch, m, rep: StepReport, restarts, retry: RetryPolicy) -> StepReport:
+    """Up to ``retry.max_restarts`` equilibrium restarts of the stalled cells (of those
     in ``restarts``: a (C,) bool mask, or a bool for all)."""
     rep.restarts = np.zeros(batch.C, dtype=np.int64)
     allowed = np.broadcast_to(np.asarray(restarts, dtype=bool), (batch.C,))
-    for _ in range(batch.settings.max_restarts):
+    for _ in range(retry.max_restarts):
         stuck = m & allowed & ~rep.converged & ((rep.error & kn_.ERR_STALLED) != 0) \
             & ((rep.error & kn_.ERR_NONFINITE) == 0)
         if not stuck.any():
             break
         batch.restart_from_trial(stuck)
         batch.err_np[stuck] = 0
-        again = equilibrate(batch, stuck)
+        again = equilibrate(batch, stuck, retry=retry)
         again.restarts = np.ones(batch.C, dtype=np.int64)
         _merge(rep, again, stuck)
     return rep
 
 
-def _substep_cells(batch, dE, m, give_up: int | None = None) -> StepReport:
+def _substep_cells(batch, dE, m, give_up: int | None, retry: RetryPolicy) -> StepReport:
     """The masked cells from their committed state along their step strain in sub-steps.
 
     Each cell goes its own way along the step, as fractions t of it: a kept path
@@ -474,8 +509,8 @@ def _substep_cells(batch, dE, m, give_up: int | None = None) -> StepReport:
     otherwise it starts with half the step, and a sub-step size is doubled after two
     successes in a row. A sub-step that fails is cut in half and tried again from the
     same reference (the failed trial is thrown away), down to the floor of
-    ``1 / settings.max_substeps`` of the step; only sub-steps at the floor may restart
-    (``settings.max_restarts``: a restart keeps the extra breaks of an overshooting
+    ``1 / retry.max_substeps`` of the step; only sub-steps at the floor may restart
+    (``retry.max_restarts``: a restart keeps the extra breaks of an overshooting
     trial; docs/cell_solver.md), they get ``settings.floor_relax`` relaxations of up to
     ``floor_relax_steps`` pseudo-time steps (a collapse's last chance), and a cell that
     fails there is reported failed. Between
@@ -493,9 +528,9 @@ def _substep_cells(batch, dE, m, give_up: int | None = None) -> StepReport:
     b.set_active(m)
     kst.zero_trial(b.d_cell, b.active, b.du, b.serial)  # the whole step's du is no guess for a part
     if _worth_compacting(b, m):
-        return _in_compact_batch(b, dE, m, give_up)
+        return _in_compact_batch(b, dE, m, give_up, retry)
     C, st = b.C, b.settings
-    floor = 1.0 / st.max_substeps
+    floor = 1.0 / retry.max_substeps
     rep = _empty_report(C)
     cells = [int(c) for c in np.flatnonzero(m)]
     plan = {c: list(b.cell_path.get(c, ())) for c in cells}  # breakpoints still to reach
@@ -514,7 +549,8 @@ def _substep_cells(batch, dE, m, give_up: int | None = None) -> StepReport:
         _begin(b, segment_strain(dE, t, target), go)
         relaxations = np.where(at_floor, max(st.floor_relax, st.max_relax), st.max_relax)
         steps = np.where(at_floor, max(st.floor_relax_steps, st.relax_steps), st.relax_steps)
-        part = _restart_stalled(b, go, equilibrate(b, go, relaxations, steps), at_floor)
+        part = _restart_stalled(b, go, equilibrate(b, go, relaxations, steps, retry=retry),
+                                at_floor, retry)
         _merge(rep, part, go)
         won, lost = go & part.converged, go & ~part.converged
         for c in np.flatnonzero(won):
@@ -562,13 +598,14 @@ def _worth_compacting(batch, m) -> bool:
     return frac > 0 and batch.C > 1 and int(batch.nd_np[m].sum()) <= frac * batch.n
 
 
-def _in_compact_batch(batch, dE, m, give_up: int | None = None) -> StepReport:
+def _in_compact_batch(batch, dE, m, give_up: int | None, retry: RetryPolicy) -> StepReport:
     """:func:`_substep_cells` of the masked cells, run in a batch of only them
     (:mod:`taichi_gem.cell.compact`: the same bits, without the other cells' loops and launches);
     the report is mapped back to the big batch's cells."""
     cells = np.flatnonzero(m)
     sub = compact.extract(batch, cells)
-    part = _substep_cells(sub, np.asarray(dE)[cells], np.ones(sub.C, dtype=bool), give_up)
+    part = _substep_cells(sub, np.asarray(dE)[cells], np.ones(sub.C, dtype=bool), give_up,
+                          retry)
     compact.write_back(batch, sub, cells)
     rep = _empty_report(batch.C)
     for name in ("converged", "residual", "error", "substeps") + _COUNTS:

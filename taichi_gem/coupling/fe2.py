@@ -185,11 +185,12 @@ TRIAL_COLUMNS = ("trial", "wall_s", "max_step_strain", "ok", "failed_cells",
 TANGENT_FALLBACK_RELRES = 1e-3
 
 
-def solve_batch(batch, dE, give_up=None):
+def solve_batch(batch, dE, give_up=None, retry=None):
     """Equilibrium of every cell of ``batch`` under the step strain ``dE`` ((2, 2) or
-    (C, 2, 2) tensor components), from its committed state; ``give_up`` as in
+    (C, 2, 2) tensor components), from its committed state; ``give_up`` and ``retry`` (a
+    :class:`~taichi_gem.cell.solver.RetryPolicy`) as in
     :func:`taichi_gem.cell.solver.solve_step`. Returns its ``StepReport``."""
-    return cell_solver.solve_step(batch, dE, give_up=give_up)
+    return cell_solver.solve_step(batch, dE, give_up=give_up, retry=retry)
 
 
 def batch_tangent(batch) -> np.ndarray:
@@ -255,7 +256,6 @@ class CellMaterial:
         self.rescue_restarts = int(rescue_restarts)
         self.rescue_substeps = int(rescue_substeps)
         self.rescue_tol_stall = float(rescue_tol_stall)
-        self._settings = None  # the batch's own settings while escalated
         self._stage = -1  # the rescue stage in force (escalate)
         self.stats = CellStats()
         self.last_report = None
@@ -412,10 +412,11 @@ class CellMaterial:
             "tangent_s": self._last_tangent_s})
 
     def solve_cells(self, dE, give_up=None):
-        """The cells' equilibrium under the step strain ``dE`` (:func:`solve_batch`); the
-        one place a trial solves them (:class:`~taichi_gem.coupling.shards.ShardedMaterial`
+        """The cells' equilibrium under the step strain ``dE`` (:func:`solve_batch`) with
+        the retries of the rescue stage in force (:attr:`retry_policy`); the one place a
+        trial solves them (:class:`~taichi_gem.coupling.shards.ShardedMaterial`
         fans it out to its workers)."""
-        return solve_batch(self.batch, dE, give_up=give_up)
+        return solve_batch(self.batch, dE, give_up=give_up, retry=self.retry_policy)
 
     def cells_tangent(self) -> np.ndarray:
         """(n_gp, 3, 3) consistent tangent of the cells' converged trial, MPa
@@ -458,22 +459,38 @@ class CellMaterial:
 
     @property
     def own_settings(self):
-        """The batch's own solver settings (those in force outside the rescue)."""
-        return self.batch.settings if self._settings is None else self._settings
+        """The batch's solver settings (the rescue never changes them: it passes raised
+        retries to the trials, :attr:`retry_policy`)."""
+        return self.batch.settings
 
     # ----------------------------------------------------------------- rescue
+    def _stages(self) -> tuple:
+        """The retries of the batch settings and of the three rescue stages."""
+        base = cell_solver.RetryPolicy.of(self.batch.settings)
+        sub = replace(base, max_substeps=max(base.max_substeps, self.rescue_substeps))
+        rst = replace(sub, max_restarts=max(base.max_restarts, self.rescue_restarts))
+        flow = replace(rst, tol_stall=max(base.tol_stall, self.rescue_tol_stall))
+        return base, sub, rst, flow
+
+    @property
+    def retry_policy(self):
+        """The :class:`~taichi_gem.cell.solver.RetryPolicy` a trial passes to the cells:
+        the batch settings' outside the rescue, the stage's (:meth:`escalate`) inside it."""
+        return self._stages()[self._stage + 1]
+
     def escalate(self) -> bool:
         """The last resort of a macro sub-step at the bisection floor (``on_floor`` of
-        :func:`macro.solve_path`), in two stages for the rest of the load step, each
-        called by a failure at the floor: first every cell gets ``rescue_substeps``
-        sub-steps (a cell that fails its step is re-solved alone along it in smaller
-        steps: the path through a bond cascade, without the over-breaking of restarts),
-        then ``rescue_restarts`` equilibrium restarts as well (in sub-steps at the floor size:
-        a cell whose arrangement collapses, e.g. a buckling force chain at a tiny strain,
-        is followed through the collapse), then ``rescue_tol_stall`` as well (a stalled
-        cell within that residual is accepted out of balance: it flows). A stage whose
-        grant is "none" (1 sub-step, 0 restarts, a tolerance not above ``tol_stall``) is
-        skipped.
+        :func:`macro.solve_path`), in stages for the rest of the load step, each called by
+        a failure at the floor: first every cell gets ``rescue_substeps`` sub-steps (a cell
+        that fails its step is re-solved alone along it in smaller steps: the path through
+        a bond cascade, without the over-breaking of restarts), then ``rescue_restarts``
+        equilibrium restarts as well (in sub-steps at the floor size: a cell whose
+        arrangement collapses, e.g. a buckling force chain at a tiny strain, is followed
+        through the collapse), then ``rescue_tol_stall`` as well (a stalled cell within
+        that residual is accepted out of balance: it flows). A stage that grants nothing
+        new (1 sub-step, 0 restarts, a tolerance not above ``tol_stall``) is skipped. The
+        stage is a policy the trials pass to the cells (:attr:`retry_policy`); the batch
+        settings stay the user's.
 
         Both are off in ordinary sub-steps because a sub-stepped or restarted trial costs
         more solves, and bisection gets through most stalls more cheaply
@@ -485,16 +502,11 @@ class CellMaterial:
             True if a stage was switched on now; False when there is none left: the
             sub-step must then fail.
         """
-        base = self.own_settings
-        sub = replace(base, max_substeps=max(base.max_substeps, self.rescue_substeps))
-        rst = replace(sub, max_restarts=max(base.max_restarts, self.rescue_restarts))
-        flow = replace(rst, tol_stall=max(base.tol_stall, self.rescue_tol_stall))
-        stages = (sub, rst, flow)
-        for k in range(self._stage + 1, len(stages)):
-            if stages[k] in (base, self.batch.settings):
+        stages = self._stages()
+        for k in range(self._stage + 1, len(stages) - 1):
+            if stages[k + 1] in (stages[0], stages[self._stage + 1]):
                 continue  # this stage grants nothing new
-            self._settings, self._stage = base, k
-            self.batch.settings = stages[k]
+            self._stage = k
             self.stats.rescues += 1
             return True
         return False
@@ -512,9 +524,7 @@ class CellMaterial:
             pass
 
     def relax(self) -> None:
-        """Undo :meth:`escalate` (no-op if not escalated)."""
-        if self._settings is not None:
-            self.batch.settings, self._settings = self._settings, None
+        """End the rescue (no-op if not escalated): the trials get the settings' retries."""
         self._stage = -1
 
     # ----------------------------------------------------------------- checkpoints

@@ -44,7 +44,7 @@ from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 import taichi_gem
 from taichi_gem.cell.batch import CellBatch
 from taichi_gem.cell.params import ContactParams
-from taichi_gem.cell.solver import StepReport
+from taichi_gem.cell.solver import RetryPolicy, StepReport
 from taichi_gem.coupling.fe2 import CellMaterial, batch_tangent, solve_batch
 from taichi_gem.io.probes import cell_snapshot
 from taichi_gem.runtime.backend import runtime_info
@@ -267,11 +267,12 @@ class CellShard:
     def bond(self, factors, zero_at_bonding: bool) -> None:
         self.batch.bond_initial_contacts(factors=factors, zero_at_bonding=zero_at_bonding)
 
-    def solve(self, dE, give_up):
-        """:func:`~taichi_gem.coupling.fe2.solve_batch` under ``dE`` (C_k, 2, 2): the
-        report as a dict of its fields, the (C_k, 3) Voigt stress, and the seconds it took."""
+    def solve(self, dE, give_up, retry=None):
+        """:func:`~taichi_gem.coupling.fe2.solve_batch` under ``dE`` (C_k, 2, 2) with the
+        retries ``retry``: the report as a dict of its fields, the (C_k, 3) Voigt stress,
+        and the seconds it took."""
         t0 = time.perf_counter()
-        rep = solve_batch(self.batch, dE, give_up=give_up)
+        rep = solve_batch(self.batch, dE, give_up=give_up, retry=retry)
         stress = self.batch.stress_voigt()
         return dataclasses.asdict(rep), stress, time.perf_counter() - t0
 
@@ -621,19 +622,21 @@ class ShardedBatch:
         (one batch grows its slots by the same rule, to what its neediest cell needs)."""
         return max(self._fan("slots"))
 
-    def solve(self, dE, give_up=None) -> StepReport:
+    def solve(self, dE, give_up=None, retry=None) -> StepReport:
         """Equilibrium of every cell under the step strain ``dE`` ((2, 2) or (C, 2, 2)
-        tensor) with ``give_up`` per worker (see the module docstring); the report of the
-        whole batch, in cell order."""
+        tensor) with ``give_up`` per worker (see the module docstring) and the retries
+        ``retry`` (:class:`~taichi_gem.cell.solver.RetryPolicy`; default the settings');
+        the report of the whole batch, in cell order."""
         dE = np.broadcast_to(np.asarray(dE, dtype=np.float64), (self.C, 2, 2))
-        parts = self._fan("solve", [(np.ascontiguousarray(d), give_up) for d in self._split(dE)])
+        retry = RetryPolicy.of(self._settings) if retry is None else retry
+        parts = self._fan("solve", [(np.ascontiguousarray(d), give_up, retry)
+                                    for d in self._split(dE)])
         self.traffic.add_busy("solve", max(p[2] for p in parts))
         self._stress = np.concatenate([p[1] for p in parts])
         reports = [p[0] for p in parts]
         rep = _merged_report(reports)
         self.err_np = rep.error.copy()
-        if give_up is not None and not rep.all_converged and _stopped_apart(reports,
-                                                                              self._settings):
+        if give_up is not None and not rep.all_converged and _stopped_apart(reports, retry):
             self.stopped_apart += 1
         return rep
 
@@ -699,12 +702,12 @@ class ShardedBatch:
         return out[k]
 
 
-def _stopped_apart(reports: list[dict], settings) -> bool:
+def _stopped_apart(reports: list[dict], retry) -> bool:
     """Whether a failed trial may have left the bits of one batch: with the cells'
     sub-steps on, cells of two or more workers sub-stepped or failed, so a worker may have
     gone on past the round at which one batch stops them all (``give_up``; the module
     docstring). An over-estimate: True does not mean the bits differ."""
-    if settings.max_substeps <= 1:
+    if retry.max_substeps <= 1:
         return False
     busy = [bool((r["substeps"] is not None and np.any(np.asarray(r["substeps"]) > 1))
                  or not np.all(r["converged"])) for r in reports]
@@ -733,7 +736,7 @@ class ShardedMaterial(CellMaterial):
     and tangent fanned out (:meth:`ShardedBatch.solve`, :meth:`ShardedBatch.tangent`)."""
 
     def solve_cells(self, dE, give_up=None) -> StepReport:
-        return self.batch.solve(dE, give_up=give_up)
+        return self.batch.solve(dE, give_up=give_up, retry=self.retry_policy)
 
     def cells_tangent(self) -> np.ndarray:
         return self.batch.tangent()
