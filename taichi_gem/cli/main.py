@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from pathlib import Path
 
+from taichi_gem.cli.outputs import check_output_file, check_output_folder
 from taichi_gem.runtime import backend
 
 # name -> module; each module defines add_arguments(parser) and run(args) -> int
@@ -89,16 +89,15 @@ def fill_backend_defaults(args) -> None:
 
 
 def check_outputs(args) -> None:
-    """One line, before the work, for an output file that is a folder or an output folder
-    that is a file (:data:`OUTPUT_FILES`, :data:`OUTPUT_FOLDERS`)."""
+    """One line, before the work, for an output file that is a folder (or under a file) or
+    an output folder that is a file (:data:`OUTPUT_FILES`, :data:`OUTPUT_FOLDERS`;
+    :mod:`taichi_gem.cli.outputs`)."""
     for dest in OUTPUT_FILES.get(args.command, ()):
-        value = getattr(args, dest, None)
-        if value and Path(value).is_dir():
-            raise UserError(f"--{dest} {value}: is a folder; give the file to write")
+        if getattr(args, dest, None):
+            check_output_file(f"--{dest}", getattr(args, dest))
     for dest in OUTPUT_FOLDERS.get(args.command, ()):
-        value = getattr(args, dest, None)
-        if value and Path(value).exists() and not Path(value).is_dir():
-            raise UserError(f"--{dest} {value}: is a file; give the folder to write into")
+        if getattr(args, dest, None):
+            check_output_folder(f"--{dest}", getattr(args, dest))
 
 
 def check_backend(args) -> None:

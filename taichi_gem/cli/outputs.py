@@ -1,4 +1,4 @@
-"""Checks of output-file flags before a command does its work."""
+"""Checks of the output flags before a command does its work (one-line errors)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,13 @@ def check_output_file(flag: str, out) -> None:
     folders must be (one-line ValueError naming the flag)."""
     path = Path(out)
     if path.is_dir():
-        raise ValueError(f"{flag} {out} is a folder; give a file name")
+        raise ValueError(f"{flag} {out}: is a folder; give the file to write")
     for parent in path.parents:
         if parent.exists() and not parent.is_dir():
             raise ValueError(f"{flag} {out}: {parent} is a file, not a folder")
+
+
+def check_output_folder(flag: str, out) -> None:
+    """Refuse an output folder that is a file (one-line ValueError naming the flag)."""
+    if Path(out).exists() and not Path(out).is_dir():
+        raise ValueError(f"{flag} {out}: is a file; give the folder to write into")

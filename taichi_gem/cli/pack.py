@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import sys
 
-from taichi_gem.cli.outputs import check_output_file
 
 
 def add_arguments(parser) -> None:
@@ -63,7 +62,6 @@ def _validate(args) -> None:
 
     if not args.out:
         raise ValueError("--out FILE is required")
-    check_output_file("--out", args.out)
     if (args.n is None) == (args.source is None):
         raise ValueError("give exactly one of --n N (new packing) or --from FILE (sub-cell)")
     if args.n is not None:

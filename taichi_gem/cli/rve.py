@@ -6,7 +6,6 @@ import sys
 
 import numpy as np
 
-from taichi_gem.cli.outputs import check_output_file
 
 
 def _triple(text):
@@ -50,9 +49,6 @@ def run(args) -> int:
     direction = _triple(args.strain)
     params = ContactParams(kn=args.kn, kt=args.kt, phi_deg=args.phi, cn=args.cn, ct=args.ct)
     settings = SolverSettings(tol_eq=args.tol, tangent_rtol=1e-10)  # TANGENT.csv is a result
-    check_output_file("--out", args.out)
-    if args.tangent:
-        check_output_file("--tangent", args.tangent)
     packing = read_packing(args.packing, cell=args.cell)
     strain_path(packing, direction, args.xi, args.steps, settings)  # refused before Taichi
     rt = taichi_gem.init(arch=args.arch, precision=args.precision)
