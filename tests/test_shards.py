@@ -172,6 +172,8 @@ def test_two_workers_give_the_bonded_block_of_one_process(pair, bonded_alone, tm
     assert info["workers"] == 2 and info["status"] == "finished", info
 
 
+@pytest.mark.float64_only("the reduced biaxial's 64-disk cell is generated at the generator's "
+                           "default tolerance, which float32 cannot resolve (refused)")
 def test_two_workers_give_the_reduced_biaxial_of_one_process(pair, rve64, tmp_path):
     from taichi_gem.coupling.run import run_scene
 
@@ -185,6 +187,8 @@ def test_two_workers_give_the_reduced_biaxial_of_one_process(pair, rve64, tmp_pa
     assert info["trials_stopped_per_worker"] == 0, info
 
 
+@pytest.mark.float64_only("the reduced biaxial's 64-disk cell is generated at the generator's "
+                           "default tolerance, which float32 cannot resolve (refused)")
 def test_failed_trials_give_the_rows_and_the_failure_of_one_process(pair, rve64, tmp_path):
     """Cells allowed 3 Newton iterations fail (and sub-step) in both workers until the run
     fails at its bisection floor: the same trial rows (failed cells, abandoned ones, the
@@ -280,6 +284,9 @@ def test_the_run_command_with_one_worker_and_its_errors(cluster, bonded_alone, t
 
 
 # ------------------------------------------------------------------ batch independence
+@pytest.mark.float64_only("the two cells are stored float64 states; in float32 both fail the "
+                           "first trial, and give_up = 0 then abandons cell 0 beside cell 1 by "
+                           "design (give_up counts the batch's failures)")
 def test_a_cell_has_the_same_bits_alone_and_beside_another(ti_runtime):
     """Two cells of the reduced biaxial (max_newton 20, in load step 11), stored in
     tests/data/two_cells_escape.npz, solved under two trials of their load step: cell 0
