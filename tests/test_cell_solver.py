@@ -171,7 +171,7 @@ def test_a_tangent_the_krylov_solves_miss_comes_from_a_sparse_lu(ti_runtime):
     from dataclasses import replace
 
     from taichi_gem.packing.generate import default_packing_path
-    from taichi_gem.cell.kernels.neighbors import ERR_KRYLOV
+    from taichi_gem.runtime.errors import ERR_KRYLOV
     from taichi_gem.packing.disks import read_packing
 
     Cs = []
@@ -440,7 +440,7 @@ def test_one_huge_step_ends_converged_or_reports(ti_runtime):
     assert np.all(np.isfinite(b.stress())), "NaN stress"
     if not rep.all_converged:
         # reported as failed, with the reason, and not a cell that tol_stall accepts
-        from taichi_gem.cell.kernels.neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+        from taichi_gem.runtime.errors import ERR_NONFINITE, ERR_NOT_CONVERGED
 
         err = int(rep.error[0])
         assert err & ERR_NOT_CONVERGED, rep
@@ -664,7 +664,7 @@ def test_relaxation_settles_a_shaken_cell_and_newton_finishes(ti_runtime, monkey
 def test_stalled_cell_within_tol_stall_is_accepted_and_flagged(ti_runtime):
     """A cell out of iterations is converged-with-a-flag (ERR_LOOSE) when its residual
     ratio is within tol_stall, failed otherwise; the flag is cleared by the next solve."""
-    from taichi_gem.cell.kernels.neighbors import ERR_LOOSE, ERR_NOT_CONVERGED
+    from taichi_gem.runtime.errors import ERR_LOOSE, ERR_NOT_CONVERGED
 
     pk = jammed_hex(4, 4, seed=3)
     # float32: a tol_stall above 100 eps kn L of the mean force (3.6e-3 on this cell) gives

@@ -380,7 +380,7 @@ def test_a_failure_message_names_the_failed_cells_not_the_abandoned_ones():
     from types import SimpleNamespace
 
     from taichi_gem.coupling.fe2 import CellMaterial
-    from taichi_gem.cell.kernels.neighbors import ERR_ABANDONED, ERR_NOT_CONVERGED, ERR_STALLED
+    from taichi_gem.runtime.errors import ERR_ABANDONED, ERR_NOT_CONVERGED, ERR_STALLED
 
     rep = SimpleNamespace(converged=np.array([True, False, False, False]),
                           residual=np.array([1e-9, 2e-9, 0.5, 3e-9]),

@@ -138,6 +138,31 @@ def test_shipped_rve200():
     assert float(pk.meta["void_ratio"]) == pytest.approx(pk.void_ratio(), abs=1e-6)
 
 
+def test_overflowing_lists_and_bins_start_again_to_the_same_packing(ti_runtime, monkeypatch):
+    """Neighbour lists and bins too small for the packing: the kernels set ERR_OVERFLOW and
+    ERR_BIN_OVERFLOW (the one vocabulary of taichi_gem.runtime.errors), the batch starts
+    again with doubled slots, and the packing is the one of ample slots, to the bit."""
+    from taichi_gem.runtime import errors
+
+    kw = dict(FAST, max_attempts=50)
+    ample = gen.generate(40, P, KN, seed=5, **kw)[0]
+    seen = []
+    real = gen._Overflow.__init__
+
+    def record(self, bits):
+        seen.append(bits)
+        real(self, bits)
+
+    monkeypatch.setattr(gen._Overflow, "__init__", record)
+    monkeypatch.setattr(gen, "FIRST_NEIGHBOUR_SLOTS", 2)
+    monkeypatch.setattr(gen, "FIRST_BIN_SLOTS", 1)
+    tight = gen.generate(40, P, KN, seed=5, **kw)[0]
+    assert any(b & errors.ERR_OVERFLOW for b in seen), seen
+    assert any(b & errors.ERR_BIN_OVERFLOW for b in seen), seen
+    assert not any(b & ~(errors.ERR_OVERFLOW | errors.ERR_BIN_OVERFLOW) for b in seen), seen
+    assert np.array_equal(tight.x, ample.x) and np.array_equal(tight.cell, ample.cell)
+
+
 def test_same_seed_same_packing(ti_runtime):
     kw = dict(FAST, max_attempts=50)
     a = gen.generate(40, P, KN, seed=5, **kw)[0]

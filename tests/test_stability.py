@@ -19,6 +19,7 @@ from taichi_gem.packing.disks import Packing, hexagonal_packing, read_packing
 from taichi_gem.cell.params import ContactParams, SolverSettings
 from taichi_gem.cell import contacts
 from taichi_gem.cell import solver as cell_solver
+from taichi_gem.runtime import errors
 
 pytestmark = pytest.mark.float32_core  # run again in float32 (tests/test_float32_mode.py)
 U22 = np.array([[0.0, 0.0], [0.0, 1.0]])
@@ -48,7 +49,7 @@ def _rve200():
 def _converged_or_flagged(b, rep, what):
     assert np.all(np.isfinite(b.stress())), f"{what}: NaN stress"
     assert np.all(np.isfinite(rep.residual)), f"{what}: NaN residual"
-    from taichi_gem.cell.kernels.neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+    from taichi_gem.runtime.errors import ERR_NONFINITE, ERR_NOT_CONVERGED
 
     bad = ~np.asarray(rep.converged, dtype=bool)
     err = np.asarray(rep.error)[bad]
@@ -64,7 +65,7 @@ def test_a_cell_gone_non_finite_is_never_reported_converged(ti_runtime):
     largest disk residual reads 0 (max ignores NaN), which passed the equilibrium test (the
     swollen cell of the next test did so in float32, its FIRE with the old mass gone
     non-finite). It must be not converged, with ERR_NONFINITE and ERR_NOT_CONVERGED."""
-    from taichi_gem.cell.kernels.neighbors import ERR_NONFINITE, ERR_NOT_CONVERGED
+    from taichi_gem.runtime.errors import ERR_NONFINITE, ERR_NOT_CONVERGED
 
     b = _batch([jammed_hex(4, 4, seed=3)])
     assert cell_solver.solve_step(b, np.zeros((2, 2))).all_converged
@@ -178,7 +179,7 @@ def test_fe2_rescue_lets_a_cell_without_equilibrium_flow_with_its_error_stated(t
     ladder has no such stage; with it, the default ladder ends with it."""
     from taichi_gem.macro import MaterialFailure
     from taichi_gem.coupling.fe2 import CellMaterial
-    from taichi_gem.cell.kernels.neighbors import ERR_LOOSE
+    from taichi_gem.runtime.errors import ERR_LOOSE
 
     pk = _rve200()
     swollen = Packing(pk.x * 1.003, pk.r, pk.cell * 1.003)
@@ -350,7 +351,6 @@ def test_a_collapsing_cell_gets_through_at_the_substep_floor(ti_runtime, monkeyp
     it to tol_eq. Sub-steps above the floor keep the fail-fast 1 x 500."""
     from pathlib import Path
 
-    from taichi_gem.cell.kernels import neighbors as kn_
     from taichi_gem.cell import solver
 
     data = np.load(Path(__file__).parent / "data" / "collapse_gp170.npz")
@@ -379,9 +379,9 @@ def test_a_collapsing_cell_gets_through_at_the_substep_floor(ti_runtime, monkeyp
         _converged_or_flagged(b, rep, f"floor {floor}")  # finite, and flagged if failed
         out[floor] = rep, list(calls)
     (stalled, _), (rep, seen) = out[(1, 500)], out[(4, 2000)]
-    assert not stalled.converged[0] and stalled.error[0] & kn_.ERR_STALLED, stalled
+    assert not stalled.converged[0] and stalled.error[0] & errors.ERR_STALLED, stalled
     assert rep.converged[0] and rep.residual[0] <= 1e-8 and rep.substeps[0] == 4, rep
-    assert rep.error[0] & (kn_.ERR_STALLED | kn_.ERR_LOOSE) == 0, rep
+    assert rep.error[0] & (errors.ERR_STALLED | errors.ERR_LOOSE) == 0, rep
     assert rep.relaxation_steps[0] > 2 * 500  # the floor's relaxations were needed
     assert b.cell_path[0] == path
     # the kept path skips the whole-step solve; (I + t0 dE)^-1 makes the parts uneven by 1e-3
@@ -465,7 +465,6 @@ def test_growing_the_neighbour_slots_keeps_every_cells_trial_state(ti_runtime):
     1, outside the rebuild, keeps its trial contacts, mates and residual (before, the
     reallocation cleared them and a commit would have folded zero forces and no bonds in),
     and both cells commit to the same state as without the growth."""
-    from taichi_gem.cell.kernels import neighbors as kn_
     from taichi_gem.cell import solver
 
     pk = jammed_hex(6, 6, seed=5)
@@ -476,7 +475,7 @@ def test_growing_the_neighbour_slots_keeps_every_cells_trial_state(ti_runtime):
         assert cell_solver.solve_step(x, np.stack([dE, 2 * dE])).all_converged
     stress, res = b.stress().copy(), b.res.to_numpy().copy()
     err = b.err.to_numpy()
-    b.err.from_numpy(err | np.array([kn_.ERR_OVERFLOW, 0], dtype=err.dtype))
+    b.err.from_numpy(err | np.array([errors.ERR_OVERFLOW, 0], dtype=err.dtype))
     M0 = b.M
     contacts.rebuild_neighbours(b, np.array([True, False]))
     contacts.update_contacts(b, np.array([True, False]))
@@ -639,7 +638,7 @@ def test_a_trial_past_its_allowance_of_failed_cells_abandons_the_rest(ti_runtime
     so a trial its caller will throw away stops early; within the allowance the solve is
     the one without it, bit for bit. Two cells (max_newton 10, 4 sub-steps at most): A
     needs three sub-steps of its step, B fails at the floor while A is still going."""
-    from taichi_gem.cell.kernels.neighbors import ERR_ABANDONED
+    from taichi_gem.runtime.errors import ERR_ABANDONED
 
     P = ContactParams(kn=50.0, kt=35.0, phi_deg=25.0)
     shape = np.array([[-1.0, 0.3], [0.3, -0.5]])

@@ -25,6 +25,7 @@ import taichi as ti
 from taichi_gem.cell.kernels import contact as kc
 from taichi_gem.cell.kernels import neighbors as kn_
 from taichi_gem.cell.kernels import stiffness as ks
+from taichi_gem.runtime import errors
 
 VOIGT_UNITS = np.array(
     [[[1.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]], [[0.0, 0.5], [0.5, 0.0]]]
@@ -112,10 +113,10 @@ def rebuild_neighbours(batch, mask) -> None:
                             b.nbx, b.nby, b.b0, b.bin_of, b.bin_cnt, b.bin_start, b.items,
                             b.e_cnt, b.e_j, b.e_k, b.e_own, b.err, b.serial)
         err = b.host(b.err)
-        if np.any(err[mask] & kn_.ERR_OVERFLOW):
+        if np.any(err[mask] & errors.ERR_OVERFLOW):
             grow_entries(b, old, int(np.ceil(b.M * 1.5)))
             grown = True
-            b.err.from_numpy(err & ~kn_.ERR_OVERFLOW)
+            b.err.from_numpy(err & ~errors.ERR_OVERFLOW)
             continue
         break
     kn_.find_mates(b.M, b.d_cell, b.active, b.e_cnt, b.e_j, b.e_k, b.e_mate, b.err, b.serial)

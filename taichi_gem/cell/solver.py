@@ -30,10 +30,10 @@ from taichi_gem.cell.contacts import (cell_scalar, compute_stress, lists_stale,
                                       set_step, update_contacts)
 from taichi_gem.cell.kernels import contact as kc
 from taichi_gem.cell.kernels import krylov as kk
-from taichi_gem.cell.kernels import neighbors as kn_
 from taichi_gem.cell.kernels import state as kst
 from taichi_gem.cell.krylov import StiffnessOperator, bicgstab
 from taichi_gem.cell.relax import relax
+from taichi_gem.runtime import errors
 
 
 STALL_WINDOW = 25  # outer iterations without tenfold progress before a cell relaxes or gives up
@@ -134,7 +134,7 @@ def tolerance_of(batch, report) -> np.ndarray:
     st = b.settings
     scale = np.where(b.fscale_np > 0, b.fscale_np, b.kn_np * b.rmean_np)
     held = (st.tol_eq * b.fscale_np + rounding_allowance(b)) / scale
-    return np.where((report.error & kn_.ERR_LOOSE) != 0, st.tol_stall, held)
+    return np.where((report.error & errors.ERR_LOOSE) != 0, st.tol_stall, held)
 
 
 def _damp(cells, sigma) -> None:
@@ -193,7 +193,7 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
         b.last_history.append((ratio.copy(), sigma.copy(), act.copy()))
         conv |= done
         if np.any(act & bad):
-            b.err_np[act & bad] |= kn_.ERR_NONFINITE
+            b.err_np[act & bad] |= errors.ERR_NONFINITE
         act = act & ~done & ~bad
         if it >= 2 * CYCLE_WINDOW:
             # no tenfold progress over the last window: no equilibrium nearby (or a cycle)
@@ -221,8 +221,8 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
                 # a stalled cell already in equilibrium to tol_stall is accepted, flagged
                 loose = stalled & (ratio <= tol_stall)
                 conv |= loose
-                b.err_np[loose] |= kn_.ERR_LOOSE
-                b.err_np[stalled & ~loose] |= kn_.ERR_STALLED
+                b.err_np[loose] |= errors.ERR_LOOSE
+                b.err_np[stalled & ~loose] |= errors.ERR_STALLED
                 act = act & ~stalled
         if not act.any() or it == st.max_newton:
             break
@@ -286,10 +286,10 @@ def equilibrate(batch, mask=None, max_relax=None, relax_steps=None,
             ratio[stale], bad[stale] = r4[stale], b4[stale]
     last = act & ~conv & (ratio <= tol_stall)  # out of iterations, but within tol_stall
     conv |= last
-    b.err_np[last] |= kn_.ERR_LOOSE
+    b.err_np[last] |= errors.ERR_LOOSE
     failed = mask & ~conv
-    b.err_np[failed] |= kn_.ERR_NOT_CONVERGED
-    b.err_np |= b.host(b.err) & (kn_.ERR_NO_MATE | kn_.ERR_LOST_CONTACT)
+    b.err_np[failed] |= errors.ERR_NOT_CONVERGED
+    b.err_np |= b.host(b.err) & (errors.ERR_NO_MATE | errors.ERR_LOST_CONTACT)
     compute_stress(b, mask)
     return StepReport(conv, iters, kry, resid, b.err_np.copy(),
                       b.rebuilds - rebuilds0, fire, predicted=predicted)
@@ -407,7 +407,7 @@ def solve_step(batch, dE, mask=None, give_up: int | None = None,
     if whole.any():
         _merge(rep, _solve_whole(b, dE, whole, still | (not cut), retry), whole)
     todo = (kept | (whole & ~rep.converged & cut)) & ~still
-    todo &= (rep.error & kn_.ERR_NONFINITE) == 0
+    todo &= (rep.error & errors.ERR_NONFINITE) == 0
     if todo.any():
         if give_up is not None:  # the failures already final count against the allowance
             give_up = int(give_up) - int(np.count_nonzero(m & ~rep.converged & ~todo))
@@ -462,9 +462,9 @@ def _merge(rep: StepReport, part: StepReport, cells) -> None:
 def _begin(batch, dE, m) -> None:
     """Set the step strain of the masked cells and clear their per-solve error bits."""
     set_step(batch, dE, m)
-    sticky = kn_.ERR_LOST_CONTACT | kn_.ERR_NO_MATE  # per solve, not for ever
-    batch.err_np[m] &= ~(kn_.ERR_NOT_CONVERGED | kn_.ERR_NONFINITE | kn_.ERR_KRYLOV
-                         | kn_.ERR_STALLED | kn_.ERR_LOOSE | sticky)
+    sticky = errors.ERR_LOST_CONTACT | errors.ERR_NO_MATE  # per solve, not for ever
+    batch.err_np[m] &= ~(errors.ERR_NOT_CONVERGED | errors.ERR_NONFINITE | errors.ERR_KRYLOV
+                         | errors.ERR_STALLED | errors.ERR_LOOSE | sticky)
     err = batch.host(batch.err)
     if np.any(err[m] & sticky):
         err[m] &= ~sticky
@@ -489,8 +489,8 @@ def _restart_stalled(batch, m, rep: StepReport, restarts, retry: RetryPolicy) ->
     rep.restarts = np.zeros(batch.C, dtype=np.int64)
     allowed = np.broadcast_to(np.asarray(restarts, dtype=bool), (batch.C,))
     for _ in range(retry.max_restarts):
-        stuck = m & allowed & ~rep.converged & ((rep.error & kn_.ERR_STALLED) != 0) \
-            & ((rep.error & kn_.ERR_NONFINITE) == 0)
+        stuck = m & allowed & ~rep.converged & ((rep.error & errors.ERR_STALLED) != 0) \
+            & ((rep.error & errors.ERR_NONFINITE) == 0)
         if not stuck.any():
             break
         batch.restart_from_trial(stuck)
@@ -567,7 +567,7 @@ def _substep_cells(batch, dE, m, give_up: int | None, retry: RetryPolicy) -> Ste
         on = won & ~done
         if on.any():
             b.restart_from_trial(on)
-        out = lost & (at_floor | ((part.error & kn_.ERR_NONFINITE) != 0))
+        out = lost & (at_floor | ((part.error & errors.ERR_NONFINITE) != 0))
         again = lost & ~out
         for c in np.flatnonzero(again):
             half = 0.5 * size[c]
@@ -582,7 +582,7 @@ def _substep_cells(batch, dE, m, give_up: int | None, retry: RetryPolicy) -> Ste
         if give_up is not None and lost_for_good > give_up and go.any():
             abandoned = go.copy()  # the trial is lost anyway: stop the rest
             rep.converged[go] = False
-            rep.error[go] |= kn_.ERR_NOT_CONVERGED | kn_.ERR_ABANDONED
+            rep.error[go] |= errors.ERR_NOT_CONVERGED | errors.ERR_ABANDONED
             break
     for c in cells:  # a failed cell keeps the part it got through: no whole-step retry
         if not abandoned[c]:

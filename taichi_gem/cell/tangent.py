@@ -16,9 +16,9 @@ from taichi_gem.cell.assemble import cell_kts
 from taichi_gem.cell.contacts import (VOIGT_UNITS, cell_scalar, prepare_operators,
                                       tensor_to_voigt_stress, update_contacts)
 from taichi_gem.cell.kernels import krylov as kk
-from taichi_gem.cell.kernels import neighbors as kn_
 from taichi_gem.cell.kernels import stiffness as ks
 from taichi_gem.cell.krylov import StiffnessOperator, bicgstab, pcg
+from taichi_gem.runtime import errors
 
 TANGENT_KRYLOV = 20  # the condensation solves (tight tolerance) get this many times max_krylov
 
@@ -98,7 +98,7 @@ def consistent_tangent(batch, mask=None) -> np.ndarray:
             xs = b.host(x)
             xs += x0.astype(xs.dtype)
             b.upload(x, xs)
-        b.err_np[mask & ~ok] |= kn_.ERR_KRYLOV
+        b.err_np[mask & ~ok] |= errors.ERR_KRYLOV
         b.tangent_relres = np.where(relres <= b.tangent_relres, b.tangent_relres, relres)
         b.set_active(mask)
         kk.remove_mean_translation(b.d0, b.nd, b.active, x, b.serial)

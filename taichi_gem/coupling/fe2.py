@@ -35,16 +35,7 @@ from taichi_gem.macro import (
     solve_path,
     solve_step,
 )
-from taichi_gem.cell.kernels.neighbors import (
-    ERR_ABANDONED,
-    ERR_KRYLOV,
-    ERR_LOOSE,
-    ERR_LOST_CONTACT,
-    ERR_NONFINITE,
-    ERR_NOT_CONVERGED,
-    ERR_OVERFLOW,
-    ERR_STALLED,
-)
+from taichi_gem.runtime.errors import ERR_ABANDONED, ERR_KRYLOV, ERR_LOOSE, describe
 from taichi_gem.cell import solver as cell_solver
 from taichi_gem.cell.batch import CellBatch
 from taichi_gem.cell.contacts import voigt_to_tensor
@@ -68,19 +59,8 @@ __all__ = [
     "run_path",
 ]
 
-_BITS = ((ERR_NOT_CONVERGED, "not converged"), (ERR_STALLED, "stalled"),
-         (ERR_NONFINITE, "non-finite"), (ERR_KRYLOV, "tangent solve"),
-         (ERR_LOST_CONTACT, "lost contact"), (ERR_OVERFLOW, "overflow"),
-         (ERR_ABANDONED, "abandoned"))
-
-
 class CoupledError(RuntimeError):
     """A coupled load step failed even at the bisection floor (one-line message)."""
-
-
-def _bits(err: int) -> str:
-    names = [name for bit, name in _BITS if err & bit]
-    return "|".join(names) if names else "none"
 
 
 def _failed_and_abandoned(rep) -> tuple[np.ndarray, np.ndarray]:
@@ -557,7 +537,7 @@ class CellMaterial:
     def _failure_message(self, rep, E_step, show: int = 4) -> str:
         bad, left = _failed_and_abandoned(rep)
         parts = [f"{gauss_label(int(c))}: residual {rep.residual[c]:.3g} after "
-                 f"{int(rep.iterations[c])} iterations, bits {_bits(int(rep.error[c]))}"
+                 f"{int(rep.iterations[c])} iterations, bits {describe(rep.error[c])}"
                  for c in bad[:show]]
         more = f"; and {bad.size - show} more" if bad.size > show else ""
         n_left = int(np.count_nonzero(left))

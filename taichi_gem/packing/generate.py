@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from taichi_gem.packing import generate_kernels as gk
+from taichi_gem.runtime import errors
 from taichi_gem.packing import grading as sizes_mod
 from taichi_gem.packing.disks import Packing, PackingError
 
@@ -657,6 +658,13 @@ def _loose_state(spec: PackingSpec, settings: FireSettings) -> _CellInit:
 # ------------------------------------------------------------------ the batch
 
 
+# neighbour-list slots per disk and disk slots per bin of a batch's first try; a kernel that
+# overflows one sets ERR_OVERFLOW or ERR_BIN_OVERFLOW (taichi_gem.runtime.errors) and the
+# batch starts again with it doubled: the result does not depend on them
+FIRST_NEIGHBOUR_SLOTS = 32
+FIRST_BIN_SLOTS = 32
+
+
 class _Overflow(Exception):
     def __init__(self, bits):
         super().__init__(bits)
@@ -963,7 +971,7 @@ def _relax(cells: Sequence[_CellInit], crit: _Criteria, settings: FireSettings, 
         L = cell.L if cell.anneal else jammed_lengths(cell.r, cell.aspect)
         check_reachable(cell.r, L, cell.pressure, cell.kn, eps,
                         min(crit.tol_pressure, crit.tol_force))
-    nbr_cap, bin_cap = 32, 32
+    nbr_cap, bin_cap = FIRST_NEIGHBOUR_SLOTS, FIRST_BIN_SLOTS
     bar = None
     if progress:
         from tqdm import tqdm
@@ -977,9 +985,9 @@ def _relax(cells: Sequence[_CellInit], crit: _Criteria, settings: FireSettings, 
             try:
                 return _drive(batch, cells, crit, settings, bar)
             except _Overflow as exc:
-                if exc.bits & gk.ERR_NBR:
+                if exc.bits & errors.ERR_OVERFLOW:
                     nbr_cap *= 2
-                if exc.bits & gk.ERR_BIN:
+                if exc.bits & errors.ERR_BIN_OVERFLOW:
                     bin_cap *= 2
                 if bar is not None:
                     bar.reset()

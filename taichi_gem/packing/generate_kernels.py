@@ -54,6 +54,7 @@ or ``fire_step_flat`` (one parallel loop per stage over all disks: for GPUs).
 
 import taichi as ti
 
+from taichi_gem.runtime.errors import ERR_BIN_OVERFLOW, ERR_OVERFLOW
 from taichi_gem.runtime.launch import kernel
 
 #: disks per reduction chunk
@@ -134,8 +135,6 @@ BARO_ISO, BARO_AXES = 0, 1
 
 # ---- states and error bits ----
 ACTIVE, CONVERGED, MAXITER, FAILED = 0, 1, 2, 3
-ERR_NBR = 1  # a neighbour list overflowed its capacity K
-ERR_BIN = 2  # a bin overflowed its capacity
 
 #: fewer contacts than this make a disk a rattler in the in-kernel stopping test
 MIN_CONTACTS = 3
@@ -289,7 +288,7 @@ def disk_bin(i, s: _A, s0: _A, cell_of: _A, ci: _A, bins: _A, bin_n: _A):
         if q < bins.shape[1]:
             bins[b, q] = i
         else:
-            ti.atomic_or(ci[c, CI_ERR], ERR_BIN)
+            ti.atomic_or(ci[c, CI_ERR], ERR_BIN_OVERFLOW)
 
 
 @ti.func
@@ -367,7 +366,7 @@ def disk_neighbours(i, s: _A, r: _A, cell_of: _A, cf: _A, ci: _A, bins: _A, bin_
                                 nbr[i, cnt, 2] = k2
                             cnt += 1
         if cnt > cap:
-            ti.atomic_or(ci[c, CI_ERR], ERR_NBR)
+            ti.atomic_or(ci[c, CI_ERR], ERR_OVERFLOW)
             cnt = cap
         nnb[i] = cnt
         sort_neighbours(i, cnt, nbr)

@@ -16,17 +16,9 @@ nb_a = floor(width_a / cutoff) (width_a the distance between the cell's faces), 
 import taichi as ti
 
 from taichi_gem.runtime.backend import cell_spread
+from taichi_gem.runtime.errors import ERR_LOST_CONTACT, ERR_NO_MATE, ERR_OVERFLOW
 from taichi_gem.runtime.launch import kernel
 
-ERR_OVERFLOW = 1  # more than M neighbours for some disk
-ERR_NO_MATE = 2  # neighbour relation not symmetric (should not happen)
-ERR_LOST_CONTACT = 4  # a bonded or loaded contact fell out of the list
-ERR_NONFINITE = 8  # NaN or inf in a residual
-ERR_NOT_CONVERGED = 16  # equilibrium not reached in max_newton iterations
-ERR_KRYLOV = 32  # a tangent solve did not converge
-ERR_STALLED = 64  # equilibrium iteration stopped making progress
-ERR_LOOSE = 128  # accepted at tol_stall after a stall (not an error: a flag)
-ERR_ABANDONED = 256  # left unsolved: more cells of its trial had failed than it may lose (host)
 
 
 @kernel
