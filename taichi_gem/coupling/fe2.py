@@ -51,6 +51,7 @@ __all__ = [
     "StressTraction",
     "StepRecord",
     "step_record",
+    "trial_record",
     "force_floor",
     "make_cells",
     "initial_imbalance",
@@ -163,6 +164,34 @@ TRIAL_COLUMNS = ("trial", "wall_s", "max_step_strain", "ok", "failed_cells",
 # good Newton matrix even if it missed tangent_rtol (ERR_KRYLOV, e.g. relres 1e-6), and
 # better than the committed one, which lags a whole step.
 TANGENT_FALLBACK_RELRES = 1e-3
+
+
+def trial_record(rep, trial: int, wall_s: float, E_step, ok: bool, tangent_s: float) -> dict:
+    """The :data:`TRIAL_COLUMNS` record of one cell trial: its number, wall time (s),
+    largest step-strain component, whether it gave every cell a state, and from the cells'
+    report ``rep`` the failed, abandoned, sub-stepped and loose cells, the first failure,
+    and the cells' Newton iterations and matrix-vector products (median, 95th percentile,
+    largest), then the seconds of its tangent (0: none computed)."""
+    failed, left = _failed_and_abandoned(rep)
+    subs = rep.substeps if rep.substeps is not None else np.ones(len(rep.converged))
+    mv = 2 * np.asarray(rep.krylov_iterations)
+    loose = (rep.error & ERR_LOOSE) != 0
+    return {
+        "trial": trial, "wall_s": wall_s,
+        "max_step_strain": float(np.abs(E_step).max(initial=0.0)), "ok": int(ok),
+        "failed_cells": int(failed.size), "abandoned_cells": int(np.count_nonzero(left)),
+        "substepped_cells": int(np.count_nonzero(subs > 1)),
+        "loose_cells": int(np.count_nonzero(loose)),
+        "max_cell_iterations": int(np.max(rep.iterations, initial=0)),
+        "first_failed_gp": int(failed[0]) if failed.size else -1,
+        "first_failed_residual": float(rep.residual[failed[0]]) if failed.size else np.nan,
+        "max_loose_residual": float(np.max(rep.residual[loose], initial=0.0)),
+        "median_cell_iterations": float(np.median(rep.iterations)),
+        "p95_cell_iterations": float(np.percentile(rep.iterations, 95)),
+        "median_cell_matvecs": float(np.median(mv)),
+        "p95_cell_matvecs": float(np.percentile(mv, 95)),
+        "max_cell_matvecs": int(np.max(mv, initial=0)),
+        "tangent_s": tangent_s}
 
 
 def solve_batch(batch, dE, give_up=None, retry=None):
@@ -369,27 +398,9 @@ class CellMaterial:
     def _log_trial(self, E_step, t0, ok: bool) -> None:
         if self.trial_log is None or self.last_report is None:
             return
-        rep = self.last_report
-        failed, left = _failed_and_abandoned(rep)
-        subs = rep.substeps if rep.substeps is not None else np.ones(self.n_gp)
-        mv = 2 * np.asarray(rep.krylov_iterations)
-        self.trial_log({
-            "trial": self.stats.trials, "wall_s": time.perf_counter() - t0,
-            "max_step_strain": float(np.abs(E_step).max(initial=0.0)), "ok": int(ok),
-            "failed_cells": int(failed.size), "abandoned_cells": int(np.count_nonzero(left)),
-            "substepped_cells": int(np.count_nonzero(subs > 1)),
-            "loose_cells": int(np.count_nonzero(rep.error & ERR_LOOSE)),
-            "max_cell_iterations": int(np.max(rep.iterations, initial=0)),
-            "first_failed_gp": int(failed[0]) if failed.size else -1,
-            "first_failed_residual": float(rep.residual[failed[0]]) if failed.size else np.nan,
-            "max_loose_residual": float(np.max(rep.residual[(rep.error & ERR_LOOSE) != 0],
-                                               initial=0.0)),
-            "median_cell_iterations": float(np.median(rep.iterations)),
-            "p95_cell_iterations": float(np.percentile(rep.iterations, 95)),
-            "median_cell_matvecs": float(np.median(mv)),
-            "p95_cell_matvecs": float(np.percentile(mv, 95)),
-            "max_cell_matvecs": int(np.max(mv, initial=0)),
-            "tangent_s": self._last_tangent_s})
+        self.trial_log(trial_record(self.last_report, self.stats.trials,
+                                    time.perf_counter() - t0, E_step, ok,
+                                    self._last_tangent_s))
 
     def solve_cells(self, dE, give_up=None):
         """The cells' equilibrium under the step strain ``dE`` (:func:`solve_batch`) with
