@@ -125,14 +125,14 @@ def test_a_state_split_over_shards_merges_back_to_the_same_arrays(ti_runtime):
     batch's state array for array, the crack log included."""
     from taichi_gem.cell.batch import CellBatch
     from taichi_gem.cell.params import ContactParams
-    from taichi_gem.coupling.fe2 import solve_batch
+    from taichi_gem.cell.solver import solve_step
     from taichi_gem.packing.disks import hexagonal_packing
 
     packs = [hexagonal_packing(4, 4), hexagonal_packing(4, 6), hexagonal_packing(4, 4)]
     params = ContactParams(kn=50, kt=35, phi_deg=25, cn=0.05, ct=0.05)
     whole = CellBatch(packs, params, bonds=True)
     whole.bond_initial_contacts()
-    rep = solve_batch(whole, np.array([[0.0, 0.02], [0.02, 0.0]]))
+    rep = solve_step(whole, np.array([[0.0, 0.02], [0.02, 0.0]]))
     whole.commit()
     state = whole.state_dict()
     assert len(state["cracks"]) > 0, "no bond broke: the crack log is not exercised"
@@ -295,7 +295,8 @@ def test_a_cell_has_the_same_bits_alone_and_beside_another(ti_runtime):
     what sharding needs of the cells, and what one batch's results need too."""
     from taichi_gem.cell.batch import CellBatch
     from taichi_gem.cell.params import ContactParams, SolverSettings
-    from taichi_gem.coupling.fe2 import batch_tangent, solve_batch
+    from taichi_gem.cell.solver import solve_step
+    from taichi_gem.cell.tangent import consistent_tangent
     from taichi_gem.packing.disks import Packing
 
     with np.load(Path(__file__).parent / "data" / "two_cells_escape.npz") as z:
@@ -309,8 +310,8 @@ def test_a_cell_has_the_same_bits_alone_and_beside_another(ti_runtime):
         b = CellBatch([pk] * cells, params, settings)
         b.load_state(part)
         for dE in (data["dE1"], data["dE2"]):
-            rep = solve_batch(b, np.ascontiguousarray(dE[:cells]), give_up=0)
+            rep = solve_step(b, np.ascontiguousarray(dE[:cells]), give_up=0)
             if rep.all_converged:
-                batch_tangent(b)
+                consistent_tangent(b)
         stress.append(b.stress_voigt()[0])
     assert np.array_equal(stress[0], stress[1]), stress

@@ -45,8 +45,6 @@ from taichi_gem.io.probes import cell_snapshot
 __all__ = [
     "CellMaterial",
     "CellStats",
-    "solve_batch",
-    "batch_tangent",
     "CoupledError",
     "StressTraction",
     "StepRecord",
@@ -192,21 +190,6 @@ def trial_record(rep, trial: int, wall_s: float, E_step, ok: bool, tangent_s: fl
         "p95_cell_matvecs": float(np.percentile(mv, 95)),
         "max_cell_matvecs": int(np.max(mv, initial=0)),
         "tangent_s": tangent_s}
-
-
-def solve_batch(batch, dE, give_up=None, retry=None):
-    """Equilibrium of every cell of ``batch`` under the step strain ``dE`` ((2, 2) or
-    (C, 2, 2) tensor components), from its committed state; ``give_up`` and ``retry`` (a
-    :class:`~taichi_gem.cell.solver.RetryPolicy`) as in
-    :func:`taichi_gem.cell.solver.solve_step`. Returns its ``StepReport``."""
-    return cell_solver.solve_step(batch, dE, give_up=give_up, retry=retry)
-
-
-def batch_tangent(batch) -> np.ndarray:
-    """(C, 3, 3) consistent tangent of the converged trial of ``batch``, MPa
-    (:func:`taichi_gem.cell.tangent.consistent_tangent`; sets ``batch.err_np``,
-    ``tangent_direct`` and ``tangent_relres``)."""
-    return consistent_tangent(batch)
 
 
 class CellMaterial:
@@ -403,16 +386,17 @@ class CellMaterial:
                                     self._last_tangent_s))
 
     def solve_cells(self, dE, give_up=None):
-        """The cells' equilibrium under the step strain ``dE`` (:func:`solve_batch`) with
+        """The cells' equilibrium under the step strain ``dE`` (:func:`taichi_gem.cell.solver.solve_step`) with
         the retries of the rescue stage in force (:attr:`retry_policy`); the one place a
         trial solves them (:class:`~taichi_gem.coupling.shards.ShardedMaterial`
         fans it out to its workers)."""
-        return solve_batch(self.batch, dE, give_up=give_up, retry=self.retry_policy)
+        return cell_solver.solve_step(self.batch, dE, give_up=give_up,
+                                      retry=self.retry_policy)
 
     def cells_tangent(self) -> np.ndarray:
         """(n_gp, 3, 3) consistent tangent of the cells' converged trial, MPa
-        (:func:`batch_tangent`)."""
-        return batch_tangent(self.batch)
+        (:func:`taichi_gem.cell.tangent.consistent_tangent`)."""
+        return consistent_tangent(self.batch)
 
     def cell_snapshot(self, gp: int) -> dict:
         """The state of the cell of Gauss point ``gp``

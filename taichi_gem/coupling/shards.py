@@ -44,8 +44,9 @@ from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 import taichi_gem
 from taichi_gem.cell.batch import CellBatch
 from taichi_gem.cell.params import ContactParams
-from taichi_gem.cell.solver import RetryPolicy, StepReport
-from taichi_gem.coupling.fe2 import CellMaterial, batch_tangent, solve_batch
+from taichi_gem.cell.solver import RetryPolicy, StepReport, solve_step
+from taichi_gem.cell.tangent import consistent_tangent
+from taichi_gem.coupling.fe2 import CellMaterial
 from taichi_gem.io.probes import cell_snapshot
 from taichi_gem.runtime.backend import runtime_info
 
@@ -268,11 +269,11 @@ class CellShard:
         self.batch.bond_initial_contacts(factors=factors, zero_at_bonding=zero_at_bonding)
 
     def solve(self, dE, give_up, retry=None):
-        """:func:`~taichi_gem.coupling.fe2.solve_batch` under ``dE`` (C_k, 2, 2) with the
+        """:func:`~taichi_gem.cell.solver.solve_step` under ``dE`` (C_k, 2, 2) with the
         retries ``retry``: the report as a dict of its fields, the (C_k, 3) Voigt stress,
         and the seconds it took."""
         t0 = time.perf_counter()
-        rep = solve_batch(self.batch, dE, give_up=give_up, retry=retry)
+        rep = solve_step(self.batch, dE, give_up=give_up, retry=retry)
         stress = self.batch.stress_voigt()
         return dataclasses.asdict(rep), stress, time.perf_counter() - t0
 
@@ -281,7 +282,7 @@ class CellShard:
         to the direct solve, the relative residuals of their condensation solves, and the
         seconds it took."""
         t0 = time.perf_counter()
-        C = batch_tangent(self.batch)
+        C = consistent_tangent(self.batch)
         b = self.batch
         return (C, b.err_np.copy(), np.asarray(b.tangent_direct), np.asarray(b.tangent_relres),
                 time.perf_counter() - t0)
