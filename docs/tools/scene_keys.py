@@ -29,6 +29,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # its sibling generated_page
+from generated_page import write_or_check  # noqa: E402
+
 from taichi_gem.io import scene
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -350,15 +353,7 @@ def main(argv=None) -> int:
                         help="exit 1 if docs/scene_keys.md is out of date")
     args = parser.parse_args(argv)
     text = render(read_keys())
-    if args.check:
-        current = OUTPUT.read_text(encoding="utf-8") if OUTPUT.exists() else ""
-        if current != text:
-            print(f"{OUTPUT.relative_to(ROOT)} is out of date: run {COMMAND}", file=sys.stderr)
-            return 1
-        return 0
-    OUTPUT.write_text(text, encoding="utf-8")
-    print(f"wrote {OUTPUT.relative_to(ROOT)}")
-    return 0
+    return write_or_check(OUTPUT, text, args.check, ROOT, COMMAND)
 
 
 if __name__ == "__main__":
